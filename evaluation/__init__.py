@@ -1,0 +1,1 @@
+"""Judging grasps in MuJoCo, metrics, dataset generation, export and rendering."""

@@ -1,0 +1,230 @@
+"""``GraspSet``: K grasps of one hand, with their pregrasp and squeeze postures, and its file format.
+
+File format (``.npz``, no pickle): ``hand`` str; ``joint_names`` (n,) str; ``wrist_pos`` (K, 3) m;
+``wrist_quat`` (K, 4) wxyz; ``joints`` (K, n) rad; ``pregrasp_wrist_pos`` (K, 3);
+``pregrasp_wrist_quat`` (K, 4); ``pregrasp_joints`` (K, n); ``squeeze_joints`` (K, n);
+``score`` (K,); ``status`` (K,) str; ``meta`` a JSON string (versions, config, commit, ...).
+The wrist pose is the pose of the hand MJCF's world frame in the object (cloud) frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import tempfile
+import zipfile
+
+import numpy as np
+
+from optigrasp.errors import InvalidGraspFile
+
+__all__ = ["GraspSet", "GRASP_FILE_KEYS", "atomic_write_npz"]
+
+GRASP_FILE_KEYS = (
+    "hand",
+    "joint_names",
+    "wrist_pos",
+    "wrist_quat",
+    "joints",
+    "pregrasp_wrist_pos",
+    "pregrasp_wrist_quat",
+    "pregrasp_joints",
+    "squeeze_joints",
+    "score",
+    "status",
+    "meta",
+)
+
+_FLOAT_FIELDS = {
+    "wrist_pos": 3,
+    "wrist_quat": 4,
+    "joints": None,
+    "pregrasp_wrist_pos": 3,
+    "pregrasp_wrist_quat": 4,
+    "pregrasp_joints": None,
+    "squeeze_joints": None,
+}
+
+
+def atomic_write_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> pathlib.Path:
+    """Write ``arrays`` to ``path`` (.npz) atomically: a temporary file in the same folder, then rename.
+
+    A reader never sees a half-written file, whatever moment the writer is killed at.
+    """
+    path = pathlib.Path(path)
+    if path.suffix != ".npz":
+        path = path.with_suffix(path.suffix + ".npz")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspSet:
+    """K grasps of one hand. Arrays are read-only; build a new set to change one.
+
+    Attributes:
+        hand: hand name (``optigrasp.known_hands()``).
+        joint_names: (n,) joint names in the hand model's order.
+        wrist_pos: (K, 3) wrist position (hand MJCF world frame) in the object frame, m.
+        wrist_quat: (K, 4) wrist orientation, unit wxyz.
+        joints: (K, n) grasp joint angles, rad.
+        pregrasp_wrist_pos, pregrasp_wrist_quat, pregrasp_joints: the pregrasp posture.
+        squeeze_joints: (K, n) squeeze joint targets (closed further than the grasp).
+        score: (K,) higher is better (meaning depends on the producer; see ``meta``).
+        status: (K,) a short status word per grasp (e.g. ``ok``, ``penetration``).
+        meta: JSON-serializable dict: versions, config, commit, producer.
+    """
+
+    hand: str
+    joint_names: tuple[str, ...]
+    wrist_pos: np.ndarray
+    wrist_quat: np.ndarray
+    joints: np.ndarray
+    pregrasp_wrist_pos: np.ndarray
+    pregrasp_wrist_quat: np.ndarray
+    pregrasp_joints: np.ndarray
+    squeeze_joints: np.ndarray
+    score: np.ndarray
+    status: np.ndarray
+    meta: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        n = len(self.joint_names)
+        object.__setattr__(self, "joint_names", tuple(str(j) for j in self.joint_names))
+        k = None
+        for name, width in _FLOAT_FIELDS.items():
+            arr = np.array(getattr(self, name), dtype=np.float64)
+            want = n if width is None else width
+            if arr.ndim != 2 or arr.shape[1] != want or (k is not None and arr.shape[0] != k):
+                raise InvalidGraspFile(
+                    f"{name} must have shape (K, {want}) with the same K as the other fields; got {arr.shape}"
+                )
+            if not np.isfinite(arr).all():
+                raise InvalidGraspFile(f"{name} contains NaN or inf")
+            k = arr.shape[0]
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        for name in ("wrist_quat", "pregrasp_wrist_quat"):
+            norms = np.linalg.norm(getattr(self, name), axis=1)
+            if np.any(np.abs(norms - 1) > 1e-6):
+                raise InvalidGraspFile(f"{name} must hold unit quaternions (wxyz); norms range {norms.min():.6g}..{norms.max():.6g}")
+        score = np.array(self.score, dtype=np.float64).reshape(-1)
+        status = np.array(self.status, dtype=str).reshape(-1)
+        if score.shape != (k,) or status.shape != (k,):
+            raise InvalidGraspFile(f"score and status must have shape ({k},); got {score.shape}, {status.shape}")
+        for name, arr in (("score", score), ("status", status)):
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        try:
+            json.dumps(self.meta)
+        except TypeError as e:
+            raise InvalidGraspFile(f"meta must be JSON-serializable: {e}") from None
+
+    def __len__(self) -> int:
+        return self.wrist_pos.shape[0]
+
+    @classmethod
+    def from_grasps(cls, hand, wrist_pos, wrist_quat, joints, score=None, status=None, meta=None) -> "GraspSet":
+        """A set whose pregrasp and squeeze postures follow the rules of ``hand`` (a HandModel)."""
+        wrist_pos = np.atleast_2d(np.asarray(wrist_pos, dtype=float))
+        wrist_quat = np.atleast_2d(np.asarray(wrist_quat, dtype=float))
+        joints = np.atleast_2d(np.asarray(joints, dtype=float))
+        pre = [hand.pregrasp(t, q, th) for t, q, th in zip(wrist_pos, wrist_quat, joints)]
+        k = len(wrist_pos)
+        return cls(
+            hand=hand.name,
+            joint_names=hand.joint_names,
+            wrist_pos=wrist_pos,
+            wrist_quat=wrist_quat / np.linalg.norm(wrist_quat, axis=1, keepdims=True),
+            joints=joints,
+            pregrasp_wrist_pos=np.array([p[0] for p in pre]).reshape(k, 3),
+            pregrasp_wrist_quat=np.array([p[1] for p in pre]).reshape(k, 4),
+            pregrasp_joints=np.array([p[2] for p in pre]).reshape(k, hand.n_joints),
+            squeeze_joints=hand.squeeze_joints(joints).reshape(k, hand.n_joints),
+            score=np.zeros(k) if score is None else score,
+            status=np.full(k, "ok") if status is None else status,
+            meta=dict(meta or {}),
+        )
+
+    def subset(self, index) -> "GraspSet":
+        """The grasps at ``index`` (an int array, a slice or a boolean mask), same hand and meta."""
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for name in (*_FLOAT_FIELDS, "score", "status"):
+            fields[name] = np.atleast_1d(fields[name][index]).reshape((-1,) + fields[name].shape[1:])
+        return GraspSet(**fields)
+
+    @classmethod
+    def concatenate(cls, sets: list["GraspSet"], meta: dict | None = None) -> "GraspSet":
+        """One set of the grasps of ``sets`` (same hand and joints), in order."""
+        if not sets:
+            raise InvalidGraspFile("cannot concatenate an empty list of grasp sets")
+        first = sets[0]
+        for s in sets[1:]:
+            if s.hand != first.hand or s.joint_names != first.joint_names:
+                raise InvalidGraspFile("grasp sets of different hands cannot be concatenated")
+        fields = {name: np.concatenate([getattr(s, name) for s in sets]) for name in (*_FLOAT_FIELDS, "score", "status")}
+        return cls(hand=first.hand, joint_names=first.joint_names, meta=dict(meta if meta is not None else first.meta), **fields)
+
+    def save(self, path: str | os.PathLike) -> pathlib.Path:
+        """Write the set to ``path`` (.npz, no pickle), atomically. Returns the path written."""
+        arrays = {name: getattr(self, name) for name in _FLOAT_FIELDS}
+        arrays.update(
+            hand=np.array(self.hand),
+            joint_names=np.array(self.joint_names, dtype=str),
+            score=self.score,
+            status=np.array(self.status, dtype=str),
+            meta=np.array(json.dumps(self.meta, sort_keys=True)),
+        )
+        return atomic_write_npz(path, arrays)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "GraspSet":
+        """Read a grasp file written by :meth:`save`.
+
+        Raises:
+            InvalidGraspFile: the file is missing, not an npz, holds pickled objects, lacks keys
+                or has arrays of the wrong shape; the message names the problem.
+        """
+        path = pathlib.Path(path)
+        if not path.is_file():
+            raise InvalidGraspFile(f"{path}: no such grasp file")
+        if not zipfile.is_zipfile(path):
+            raise InvalidGraspFile(f"{path}: not a readable .npz file (not a zip archive)")
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                missing = [k for k in GRASP_FILE_KEYS if k not in data.files]
+                if missing:
+                    raise InvalidGraspFile(f"{path}: missing keys {missing} (a grasp file needs {list(GRASP_FILE_KEYS)})")
+                arrays = {k: data[k] for k in GRASP_FILE_KEYS}
+        except (zipfile.BadZipFile, OSError, EOFError) as e:
+            raise InvalidGraspFile(f"{path}: not a readable .npz file ({e})") from None
+        except ValueError as e:  # object arrays need pickle, which is refused
+            raise InvalidGraspFile(f"{path}: {e}") from None
+        try:
+            meta = json.loads(str(arrays["meta"]))
+        except json.JSONDecodeError as e:
+            raise InvalidGraspFile(f"{path}: meta is not valid JSON ({e})") from None
+        if arrays["hand"].ndim != 0 or arrays["joint_names"].ndim != 1:
+            raise InvalidGraspFile(f"{path}: hand must be a string and joint_names a (n,) string array")
+        try:
+            return cls(
+                hand=str(arrays["hand"]),
+                joint_names=tuple(arrays["joint_names"].tolist()),
+                meta=meta,
+                **{k: arrays[k] for k in (*_FLOAT_FIELDS, "score", "status")},
+            )
+        except InvalidGraspFile as e:
+            raise InvalidGraspFile(f"{path}: {e}") from None

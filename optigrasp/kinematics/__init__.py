@@ -1,0 +1,1 @@
+"""Kinematics of a hand from its compiled MuJoCo model: tree, numpy (Pinocchio), CasADi."""

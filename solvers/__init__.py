@@ -1,0 +1,1 @@
+"""Refinement of grasps as an explicit nonlinear program (CasADi + IPOPT)."""

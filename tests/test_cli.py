@@ -1,0 +1,38 @@
+"""The optigrasp command: the demo writes pictures; bad input is one line and exit status 2."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+
+def run(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "optigrasp.cli", *args], capture_output=True, text=True, env={**os.environ, "MUJOCO_GL": "egl"}, **kw)
+
+
+@pytest.mark.slow
+def test_demo_writes_a_picture(tmp_path):
+    from PIL import Image
+
+    r = run("demo", "--hand", "allegro", "--out", str(tmp_path), "--width", "320", "--height", "240")
+    assert r.returncode == 0, r.stderr
+    assert "hand allegro" in r.stdout and "16" in r.stdout
+    img = np.asarray(Image.open(tmp_path / "allegro.png"))
+    assert img.shape == (240, 320, 3)
+    # the hand (dark) and the backdrop (light) are both in the picture
+    assert (img.mean(axis=2) < 60).mean() > 0.02 and (img.mean(axis=2) > 150).mean() > 0.2
+
+
+def test_unknown_hand_is_one_line():
+    r = run("hands", "show", "barrett")
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == ["optigrasp: error: unknown hand 'barrett'; known hands: allegro, leap, shadow"]
+
+
+def test_hands_list():
+    r = run("hands", "list")
+    assert r.returncode == 0 and r.stdout.split() == ["allegro", "leap", "shadow"]
