@@ -81,6 +81,23 @@ def _dump_metadata(md: dict) -> str:
     return text.replace('"@POINTS@"', "[\n" + rows + "\n    ]") + "\n"
 
 
+def _cmd_objects(args) -> int:
+    from optigrasp.objects import SET_NAMES, object_names, object_path
+
+    if args.action == "list":
+        sets = {name: object_names(name) for name in SET_NAMES}
+        if args.json:
+            print(json.dumps(sets))
+        else:
+            for name, members in sets.items():
+                print(f"{name} ({len(members)}): {' '.join(members)}")
+        return 0
+    if not args.name:
+        raise SystemExit("optigrasp: error: give an object name (`optigrasp objects list` prints them)")
+    print(object_path(args.name))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="optigrasp", description="Dexterous grasp planning for multi-finger hands.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
@@ -100,6 +117,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--write", action="store_true", help="store the points in assets/hands/NAME.json")
     p.set_defaults(func=_cmd_hands)
+
+    p = sub.add_parser("objects", help="list the object sets, or print the mesh file of one object")
+    p.add_argument("action", choices=["list", "path"])
+    p.add_argument("name", nargs="?")
+    p.add_argument("--json", action="store_true", help='with list: {"train": [...], "validation": [...]}')
+    p.set_defaults(func=_cmd_objects)
     return parser
 
 

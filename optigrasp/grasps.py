@@ -63,6 +63,7 @@ def atomic_write_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> 
             np.savez_compressed(f, **arrays)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes files private; these are data files
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

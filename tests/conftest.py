@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import os
 
+import tempfile
+
 os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on machines without a display
+# Convex pieces computed by tests go to a throwaway cache, not the user's.
+os.environ["OPTIGRASP_CACHE_DIR"] = tempfile.mkdtemp(prefix="optigrasp-test-cache-")
 
 import numpy as np
 import pytest

@@ -1,0 +1,82 @@
+"""``PointCloud``: the one validated entry for object point clouds.
+
+Every API path that takes a cloud goes through :func:`PointCloud.__init__`, so a bad cloud fails
+here with a specific :class:`InvalidPointCloud`, never deep inside a solver.
+
+Rules (all lengths in metres):
+
+- an (N, 3) array of real numbers (int or float; bool, complex, object and strings are refused);
+- every coordinate finite (no NaN or inf);
+- at least ``MIN_POINTS`` = 64 distinct points;
+- exact duplicate points are **dropped** (a documented repair: ``n_duplicates_dropped``);
+- not degenerate: points coincident (spread below 0.1 mm), collinear or planar (the smallest
+  principal spread below 1e-3 of the largest) are refused — there is no volume to grasp;
+- largest extent at most ``MAX_EXTENT_M`` = 1.0 m: larger clouds are not graspable objects, and
+  usually millimetres read as metres.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from optigrasp.errors import InvalidPointCloud
+
+__all__ = ["PointCloud", "MIN_POINTS", "MAX_EXTENT_M"]
+
+MIN_POINTS = 64
+MAX_EXTENT_M = 1.0
+MIN_SPREAD_M = 1e-4
+DEGENERACY_RATIO = 1e-3
+
+
+class PointCloud:
+    """A validated object point cloud, (N, 3) float64, read-only.
+
+    Attributes:
+        points: (N, 3) the distinct points, in the order first seen, m.
+        n_duplicates_dropped: how many exact duplicate points were removed.
+    """
+
+    def __init__(self, points):
+        if isinstance(points, PointCloud):
+            self.points, self.n_duplicates_dropped = points.points, points.n_duplicates_dropped
+            return
+        try:
+            arr = np.asarray(points)
+        except Exception as e:  # ragged lists and the like
+            raise InvalidPointCloud(f"point cloud must be an (N, 3) array of numbers: {e}") from None
+        if arr.dtype == bool or not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+            raise InvalidPointCloud(f"point cloud must hold real numbers (float or int); got dtype {arr.dtype}")
+        if arr.ndim != 2 or arr.shape[1] != 3:
+            raise InvalidPointCloud(f"point cloud must have shape (N, 3); got {arr.shape}")
+        arr = arr.astype(np.float64)
+        bad = ~np.isfinite(arr).all(axis=1)
+        if bad.any():
+            raise InvalidPointCloud(f"point cloud has {int(bad.sum())} points with NaN or inf coordinates (first at row {int(np.argmax(bad))})")
+        _, first = np.unique(arr, axis=0, return_index=True)
+        keep = np.sort(first)
+        self.n_duplicates_dropped = int(len(arr) - len(keep))
+        arr = arr[keep]
+        if len(arr) < MIN_POINTS:
+            raise InvalidPointCloud(f"point cloud has {len(arr)} distinct points; at least {MIN_POINTS} are needed")
+        extent = float((arr.max(0) - arr.min(0)).max())
+        if extent > MAX_EXTENT_M:
+            raise InvalidPointCloud(
+                f"point cloud spans {extent:.3g} m, more than the {MAX_EXTENT_M} m of any graspable object; "
+                "are the coordinates in millimetres? Clouds are in metres"
+            )
+        spread = np.linalg.svd(arr - arr.mean(0), compute_uv=False) / np.sqrt(len(arr))
+        if spread[0] < MIN_SPREAD_M:
+            raise InvalidPointCloud(f"point cloud points are all coincident (spread {spread[0]:.2g} m)")
+        if spread[1] < DEGENERACY_RATIO * spread[0]:
+            raise InvalidPointCloud("point cloud points are collinear: there is no surface to grasp")
+        if spread[2] < DEGENERACY_RATIO * spread[0]:
+            raise InvalidPointCloud("point cloud points are planar: there is no volume to grasp")
+        arr.setflags(write=False)
+        self.points = arr
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def __repr__(self) -> str:
+        return f"PointCloud({len(self)} points, extent {float((self.points.max(0) - self.points.min(0)).max()):.3f} m)"

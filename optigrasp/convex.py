@@ -1,0 +1,120 @@
+"""Convex decomposition of object meshes (coacd), cached on disk under a content hash.
+
+coacd takes 3–115 s per object on one core, so it never runs on a hot path: pieces are looked
+up first among those shipped with optigrasp (``assets/objects/pieces``), then in the user cache
+(``$OPTIGRASP_CACHE_DIR/convex``, default ``~/.cache/optigrasp/convex``), and computed only on
+a miss, then stored. A cache file is an ``.npz`` of the pieces' hull vertices, written
+atomically. A mesh that is already convex (volume within 0.1 % of its hull's) is one piece.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import pathlib
+
+import numpy as np
+import trimesh
+
+from optigrasp import assets
+from optigrasp.errors import InvalidConfig
+from optigrasp.grasps import atomic_write_npz
+
+__all__ = ["CoacdConfig", "decompose", "mesh_key", "cache_dirs", "SHIPPED_PIECES_DIR"]
+
+log = logging.getLogger(__name__)
+SHIPPED_PIECES_DIR = assets.path("objects", "pieces")
+
+
+@dataclasses.dataclass(frozen=True)
+class CoacdConfig:
+    """Settings of coacd's approximate convex decomposition.
+
+    Attributes:
+        threshold: concavity threshold (dimensionless, of the normalized mesh); lower = more pieces.
+        preprocess_resolution: voxel resolution of coacd's manifold preprocessing.
+        mcts_iterations, mcts_max_depth, mcts_nodes: coacd's cut search budget.
+        max_convex_hull: upper bound on the number of pieces (-1: none).
+        seed: coacd's random seed (deterministic output).
+    """
+
+    threshold: float = 0.05
+    preprocess_resolution: int = 40
+    mcts_iterations: int = 100
+    mcts_max_depth: int = 3
+    mcts_nodes: int = 20
+    max_convex_hull: int = -1
+    seed: int = 0
+
+    def __post_init__(self):
+        if not 0.01 <= self.threshold <= 1.0:
+            raise InvalidConfig(f"coacd threshold must be in [0.01, 1]; got {self.threshold}")
+
+
+def mesh_key(mesh: trimesh.Trimesh, config: CoacdConfig) -> str:
+    """Content hash of a mesh and the decomposition settings (hex, 24 characters)."""
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(np.round(mesh.vertices, 9), dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
+    h.update(json.dumps(dataclasses.asdict(config), sort_keys=True).encode())
+    return h.hexdigest()[:24]
+
+
+def cache_dirs() -> list[pathlib.Path]:
+    """Where pieces are looked up, in order; the last one is where new ones are written."""
+    user = pathlib.Path(os.environ.get("OPTIGRASP_CACHE_DIR", pathlib.Path.home() / ".cache" / "optigrasp")) / "convex"
+    return [SHIPPED_PIECES_DIR, user]
+
+
+def _load(path: pathlib.Path) -> list[np.ndarray]:
+    with np.load(path, allow_pickle=False) as data:
+        vertices, counts = data["vertices"].astype(np.float64), data["counts"]
+    return np.split(vertices, np.cumsum(counts)[:-1])
+
+
+def _save(path: pathlib.Path, pieces: list[np.ndarray]) -> None:
+    # float32 keeps 0.1 m coordinates to ~1e-8 m and halves the files
+    atomic_write_npz(path, {"vertices": np.concatenate(pieces).astype(np.float32), "counts": np.array([len(p) for p in pieces])})
+
+
+def _is_convex(mesh: trimesh.Trimesh) -> bool:
+    return abs(mesh.convex_hull.volume - mesh.volume) <= 1e-3 * mesh.convex_hull.volume
+
+
+def decompose(mesh: trimesh.Trimesh, config: CoacdConfig | None = None, write_to: pathlib.Path | None = None) -> list[np.ndarray]:
+    """Convex pieces of a watertight mesh, as a list of (m_i, 3) hull vertex arrays.
+
+    Looked up in :func:`cache_dirs`, computed with coacd on a miss and stored in the user cache
+    (or in ``write_to``).
+    """
+    config = config or CoacdConfig()
+    key = mesh_key(mesh, config)
+    dirs = cache_dirs()
+    for d in dirs:
+        path = d / f"{key}.npz"
+        if path.is_file():
+            return _load(path)
+    if _is_convex(mesh):
+        pieces = [np.asarray(mesh.convex_hull.vertices, dtype=float)]
+    else:
+        import coacd
+
+        coacd.set_log_level("error")
+        log.info("coacd on a %d-face mesh (cache miss %s)", len(mesh.faces), key)
+        parts = coacd.run_coacd(
+            coacd.Mesh(np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=int)),
+            threshold=config.threshold,
+            preprocess_resolution=config.preprocess_resolution,
+            mcts_iterations=config.mcts_iterations,
+            mcts_max_depth=config.mcts_max_depth,
+            mcts_nodes=config.mcts_nodes,
+            max_convex_hull=config.max_convex_hull,
+            seed=config.seed,
+        )
+        pieces = [np.asarray(trimesh.Trimesh(v, f).convex_hull.vertices, dtype=float) for v, f in parts if len(v) >= 4]
+    target = (write_to or dirs[-1]) / f"{key}.npz"
+    _save(target, pieces)
+    return pieces

@@ -1,0 +1,384 @@
+"""``ObjectGeometry``: what the planner, the judge and the learning need to know about an object.
+
+Built from a mesh (:meth:`ObjectGeometry.from_mesh`) or from a point cloud alone
+(:meth:`ObjectGeometry.from_cloud`, the real-robot case). Either way it holds
+
+- ``pieces``: convex pieces as coal shapes — penetration is always measured against these
+  (coal's signed distance is exact for convex pairs, wrong for mesh BVHs under penetration);
+- ``surface_points`` / ``surface_normals``: dense surface samples with outward normals, in a
+  KD-tree, for the distance of query points to the surface (:meth:`query`);
+- mass properties for the simulator.
+
+Distances of query points (:meth:`query`) come from the nearest surface sample s with normal n:
+the offset p − s splits into a normal part n·(p − s) and a tangential part t; up to the sample
+spacing h (99th percentile of the distance from a surface point to its nearest sample), t is
+sampling error, so
+
+    |d| = sqrt((n·(p − s))² + max(0, |t| − h)²),
+
+exact on flat faces and within ~h of the Euclidean distance near edges and corners. The sign
+is a vote of the 8 nearest samples, Σ_k n_k·(p − s_k) / (|p − s_k| + h) < 0 meaning inside.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import pathlib
+import time
+
+import coal
+import numpy as np
+import trimesh
+from scipy import ndimage
+from scipy.cluster.vq import kmeans2
+from scipy.spatial import ConvexHull, QhullError, cKDTree
+
+from optigrasp.cloud import PointCloud
+from optigrasp.collision import coal_convex
+from optigrasp.contacts import farthest_point_sampling
+from optigrasp.convex import CoacdConfig, decompose
+from optigrasp.errors import InvalidConfig, InvalidMesh
+
+__all__ = ["ObjectGeometry", "ConvexPiece", "SurfaceQuery", "MassProperties", "CloudGeometryConfig", "load_mesh"]
+
+log = logging.getLogger(__name__)
+_SIGN_NEIGHBOURS = 8
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ConvexPiece:
+    """One convex piece: hull vertices (m, 3), halfspaces (k, 4) with n·x + b ≤ 0 inside, coal shape."""
+
+    vertices: np.ndarray
+    equations: np.ndarray
+    volume: float
+    shape: coal.ConvexBase
+
+    @classmethod
+    def from_points(cls, points: np.ndarray) -> "ConvexPiece":
+        hull = ConvexHull(np.asarray(points, dtype=float))
+        v = hull.points[hull.vertices]
+        return cls(vertices=v, equations=hull.equations, volume=float(hull.volume), shape=coal_convex(v))
+
+    def contains(self, points: np.ndarray, tol: float = 0.0) -> np.ndarray:
+        """(N,) True where points lie inside the piece (within ``tol`` m of it)."""
+        return np.all(points @ self.equations[:, :3].T + self.equations[:, 3] <= tol, axis=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class SurfaceQuery:
+    """Distances of N query points to the object surface.
+
+    Attributes:
+        distance: (N,) signed distance, m; negative inside the object.
+        nearest: (N, 3) nearest surface point.
+        normal: (N, 3) outward unit surface normal at ``nearest``.
+    """
+
+    distance: np.ndarray
+    nearest: np.ndarray
+    normal: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class MassProperties:
+    """mass kg, volume m³, centre of mass (3,) m, inertia (3, 3) about the centre of mass, kg m²."""
+
+    mass: float
+    volume: float
+    center_of_mass: np.ndarray
+    inertia: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class CloudGeometryConfig:
+    """How a point cloud becomes geometry (:meth:`ObjectGeometry.from_cloud`).
+
+    Attributes:
+        normal_neighbours: neighbours for PCA normals.
+        voxel_pitch_m: voxel size of the solid reconstruction; ``None``: from the point spacing
+            (1.2 × the 90th percentile of neighbour distances), at least extent / 40 and 2.5 mm.
+        max_pieces: number of convex pieces (k-means clusters of the solid voxels).
+        seed: k-means seed.
+    """
+
+    normal_neighbours: int = 16
+    voxel_pitch_m: float | None = None
+    max_pieces: int = 24
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.normal_neighbours < 5:
+            raise InvalidConfig("normal_neighbours must be at least 5")
+        if self.voxel_pitch_m is not None and not 5e-4 <= self.voxel_pitch_m <= 0.05:
+            raise InvalidConfig(f"voxel_pitch_m must be in [0.0005, 0.05] m; got {self.voxel_pitch_m}")
+        if self.max_pieces < 1:
+            raise InvalidConfig("max_pieces must be at least 1")
+
+
+def load_mesh(mesh_or_path) -> trimesh.Trimesh:
+    """A trimesh from a path (any format trimesh reads) or a Trimesh; raises InvalidMesh."""
+    if isinstance(mesh_or_path, trimesh.Trimesh):
+        mesh = mesh_or_path.copy()
+    else:
+        path = pathlib.Path(mesh_or_path)
+        if not path.is_file():
+            raise InvalidMesh(f"{path}: no such mesh file")
+        try:
+            # process=False: merging near-duplicate vertices can break a watertight mesh
+            mesh = trimesh.load(path, force="mesh", process=False)
+        except Exception as e:  # trimesh raises many types for unreadable files
+            raise InvalidMesh(f"{path}: cannot read a mesh ({e})") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise InvalidMesh("mesh has no faces")
+    if not np.isfinite(mesh.vertices).all():
+        raise InvalidMesh("mesh has NaN or inf vertices")
+    return mesh
+
+
+class ObjectGeometry:
+    """Geometry of one object in its own frame (see the module docstring).
+
+    Attributes:
+        name: a label.
+        mesh: the (watertight) mesh, or ``None`` for geometry built from a cloud.
+        pieces: convex pieces (list of :class:`ConvexPiece`).
+        surface_points, surface_normals: (M, 3) surface samples and outward unit normals.
+        spacing: typical distance between neighbouring surface samples, m.
+        conservative: for cloud geometry: a point inside any piece reads inside (negative).
+        timings: seconds spent in each construction step.
+    """
+
+    def __init__(self, name, mesh, pieces, surface_points, surface_normals, conservative=False, timings=None, spacing=None):
+        self.name = name
+        self.mesh = mesh
+        self.pieces = list(pieces)
+        self.surface_points = np.asarray(surface_points, dtype=float)
+        self.surface_normals = np.asarray(surface_normals, dtype=float)
+        for arr in (self.surface_points, self.surface_normals):
+            arr.setflags(write=False)
+        self.conservative = conservative
+        self.timings = dict(timings or {})
+        self._tree = cKDTree(self.surface_points)
+        if spacing is None:  # without an independent sample: twice the median neighbour distance
+            nn, _ = self._tree.query(self.surface_points, k=2)
+            spacing = 2.0 * float(np.median(nn[:, 1]))
+        self.spacing = float(spacing)
+        lo = np.min([p.vertices.min(0) for p in self.pieces], axis=0)
+        hi = np.max([p.vertices.max(0) for p in self.pieces], axis=0)
+        self.bounds = np.stack([np.minimum(lo, self.surface_points.min(0)), np.maximum(hi, self.surface_points.max(0))])
+
+    # ------------------------------------------------------------------ construction
+
+    @classmethod
+    def from_mesh(cls, mesh_or_path, name: str | None = None, coacd: CoacdConfig | None = None, n_surface: int = 20000, seed: int = 0) -> "ObjectGeometry":
+        """Geometry of a mesh (a path or a ``trimesh.Trimesh``), in the mesh's frame.
+
+        The mesh must be watertight; holes trimesh can fill are filled. Convex pieces come from
+        coacd through the content-hash cache (:mod:`optigrasp.convex`).
+        """
+        timings = {}
+        t0 = time.perf_counter()
+        mesh = load_mesh(mesh_or_path)
+        if not mesh.is_watertight:
+            mesh.merge_vertices()
+            trimesh.repair.fill_holes(mesh)
+            trimesh.repair.fix_normals(mesh)
+            if not mesh.is_watertight:
+                raise InvalidMesh(
+                    f"mesh {name or ''} is not watertight and trimesh cannot repair it; "
+                    "an object needs a closed surface (repair it, or build geometry from its points with from_cloud)"
+                )
+        if mesh.volume <= 0:
+            trimesh.repair.fix_inversion(mesh)
+        if mesh.volume <= 0:
+            raise InvalidMesh("mesh encloses no volume")
+        timings["load"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        pieces = [ConvexPiece.from_points(v) for v in decompose(mesh, coacd)]
+        timings["convex_pieces"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        points, face = trimesh.sample.sample_surface(mesh, n_surface, seed=seed)
+        # h: 99th percentile of the distance from a surface point to its nearest sample
+        probe, _ = trimesh.sample.sample_surface(mesh, 2000, seed=seed + 1)
+        spacing = float(np.percentile(cKDTree(points).query(probe)[0], 99))
+        timings["surface_samples"] = time.perf_counter() - t0
+        if name is None and not isinstance(mesh_or_path, trimesh.Trimesh):
+            name = pathlib.Path(mesh_or_path).stem
+        return cls(name or "mesh", mesh, pieces, points, mesh.face_normals[face], timings=timings, spacing=spacing)
+
+    @classmethod
+    def from_cloud(cls, points, viewpoint=None, config: CloudGeometryConfig | None = None, name: str = "cloud") -> "ObjectGeometry":
+        """Geometry from a point cloud alone (no mesh).
+
+        Solid reconstruction: the cloud's voxels (pitch ``voxel_pitch_m``), closed by one dilation,
+        interior cavities filled, eroded back (keeping every occupied voxel). Convex pieces are
+        hulls of k-means clusters of solid voxel centres plus the cloud points they hold, so a
+        hand link inside the cloud's volume reads inside (conservative). Normals: PCA over
+        neighbours, oriented out of the solid (toward ``viewpoint`` for a single view when given).
+        """
+        config = config or CloudGeometryConfig()
+        timings = {}
+        t0 = time.perf_counter()
+        cloud = PointCloud(points)
+        world_pts = cloud.points
+        # Work in the cloud's principal frame (axes signed by the third moment), so that a
+        # rigidly moved cloud gets the same voxels, clusters and pieces, moved.
+        centre = world_pts.mean(axis=0)
+        _, axes = np.linalg.eigh(np.cov((world_pts - centre).T))
+        axes = axes[:, ::-1]
+        skew = np.sum(((world_pts - centre) @ axes) ** 3, axis=0)
+        axes = axes * np.where(skew < 0, -1.0, 1.0)
+        if np.linalg.det(axes) < 0:
+            axes[:, 2] *= -1
+        # rounded to 1 nm so that float noise of the rotation cannot change a later decision
+        pts = np.round((world_pts - centre) @ axes, 9)
+        extent = float((pts.max(0) - pts.min(0)).max())
+        if config.voxel_pitch_m is None:
+            # The shell of occupied voxels must close after one dilation: the pitch follows the
+            # gaps between neighbouring points (90th percentile), at least extent / 40.
+            nn, _ = cKDTree(pts).query(pts, k=2)
+            pitch = max(extent / 40.0, 1.2 * float(np.percentile(nn[:, 1], 90)), 0.0025)
+        else:
+            pitch = config.voxel_pitch_m
+        origin = pts.min(0) - 2.5 * pitch  # the extreme points sit mid-voxel, not on a boundary
+        idx = np.floor((pts - origin) / pitch).astype(int)
+        shape = idx.max(0) + 4
+        occ = np.zeros(shape, dtype=bool)
+        occ[tuple(idx.T)] = True
+        closed = ndimage.binary_dilation(occ, iterations=1)
+        filled = ndimage.binary_fill_holes(closed)
+        solid = ndimage.binary_erosion(filled, iterations=1) | occ
+        timings["solid"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        k = min(config.normal_neighbours, len(pts) - 1)
+        _, nbr = cKDTree(pts).query(pts, k=k + 1)
+        nb = pts[nbr] - pts[nbr].mean(axis=1, keepdims=True)
+        cov = np.einsum("nki,nkj->nij", nb, nb)
+        _, vecs = np.linalg.eigh(cov)
+        normals = vecs[:, :, 0]
+        if viewpoint is not None:
+            view = (np.asarray(viewpoint, dtype=float) - centre) @ axes
+            flip = np.einsum("ij,ij->i", normals, view - pts) < 0
+        else:
+            soft = ndimage.uniform_filter(solid.astype(float), size=3)
+            step = 1.5 * pitch
+
+            def occupancy(q):
+                c = (q - origin) / pitch - 0.5
+                return ndimage.map_coordinates(soft, c.T, order=1, mode="constant")
+
+            out_plus, out_minus = occupancy(pts + step * normals), occupancy(pts - step * normals)
+            undecided = np.abs(out_plus - out_minus) < 1e-3
+            flip = np.where(undecided, np.einsum("ij,ij->i", normals, pts) < 0, out_plus > out_minus)
+        normals[flip] *= -1
+        timings["normals"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        centres = origin + (np.argwhere(solid) + 0.5) * pitch
+        n_clusters = int(max(1, min(config.max_pieces, len(centres) // 8)))
+        if n_clusters > 1:
+            _, labels = kmeans2(centres, n_clusters, seed=np.random.default_rng(config.seed), minit="++", iter=20)
+        else:
+            labels = np.zeros(len(centres), dtype=int)
+        _, near = cKDTree(centres).query(pts)
+        point_labels = labels[near]
+        solid_idx = np.argwhere(solid)
+        label_grid = np.full(solid.shape, -1)
+        label_grid[tuple(solid_idx.T)] = labels
+        pieces = []
+        for c in np.unique(labels):
+            # a cluster's hull spans its voxels grown by one (within the solid), so that
+            # neighbouring pieces overlap and leave no gap inside the volume
+            grown = ndimage.binary_dilation(label_grid == c, iterations=1) & solid
+            members = np.concatenate([origin + (np.argwhere(grown) + 0.5) * pitch, pts[point_labels == c]])
+            try:
+                hull = ConvexHull(members)
+                piece_pts = hull.points[hull.vertices]
+            except (QhullError, ValueError):  # a flat or tiny cluster: fatten it by half a voxel
+                jitter = np.array([[dx, dy, dz] for dx in (-1, 1) for dy in (-1, 1) for dz in (-1, 1)]) * pitch / 2
+                piece_pts = (members[:, None] + jitter[None]).reshape(-1, 3)
+            pieces.append(ConvexPiece.from_points(piece_pts @ axes.T + centre))
+        timings["convex_pieces"] = time.perf_counter() - t0
+        geometry = cls(name, None, pieces, world_pts, normals @ axes.T, conservative=True, timings=timings)
+        geometry.voxel_pitch = pitch
+        return geometry
+
+    # ------------------------------------------------------------------ queries
+
+    def query(self, points) -> SurfaceQuery:
+        """Signed distance, nearest surface point and outward normal for (N, 3) query points."""
+        p = np.atleast_2d(np.asarray(points, dtype=float))
+        dist_k, idx_k = self._tree.query(p, k=_SIGN_NEIGHBOURS)
+        i = idx_k[:, 0]
+        s, n = self.surface_points[i], self.surface_normals[i]
+        v = p - s
+        normal_part = np.einsum("ij,ij->i", v, n)
+        tangential = v - normal_part[:, None] * n
+        t_norm = np.linalg.norm(tangential, axis=1)
+        excess = np.maximum(0.0, t_norm - self.spacing)
+        magnitude = np.sqrt(normal_part**2 + excess**2)
+        # The sign votes over the nearest samples, weighted by closeness: near an edge the
+        # nearest sample may lie on a face seen edge-on (normal part ~0), its neighbour not.
+        votes = np.einsum("nkj,nkj->nk", p[:, None] - self.surface_points[idx_k], self.surface_normals[idx_k])
+        sign = np.where(np.sum(votes / (dist_k + self.spacing), axis=1) < 0, -1.0, 1.0)
+        if self.conservative:
+            sign = np.where(self.contains(p), -1.0, sign)
+        # nearest point: the query's foot on the sample's tangent plane, kept within h of s
+        nearest = s + tangential * (1.0 - excess / np.maximum(t_norm, 1e-300))[:, None]
+        return SurfaceQuery(distance=sign * magnitude, nearest=nearest, normal=n)
+
+    def contains(self, points, tol: float = 0.0) -> np.ndarray:
+        """(N,) True where points lie inside some convex piece (within ``tol`` m)."""
+        p = np.atleast_2d(np.asarray(points, dtype=float))
+        inside = np.zeros(len(p), dtype=bool)
+        for piece in self.pieces:
+            inside |= piece.contains(p, tol)
+        return inside
+
+    def sample(self, n: int = 2048) -> np.ndarray:
+        """(n, 3) surface points by farthest point sampling of the surface samples (deterministic)."""
+        return self.surface_points[farthest_point_sampling(self.surface_points, n)]
+
+    @property
+    def extent(self) -> float:
+        """Largest side of the bounding box, m."""
+        return float((self.bounds[1] - self.bounds[0]).max())
+
+    @property
+    def pieces_volume(self) -> float:
+        """Sum of the pieces' volumes (overlaps counted twice, as a simulator does), m³."""
+        return float(sum(p.volume for p in self.pieces))
+
+    def mass_properties(self, mass: float = 0.1) -> MassProperties:
+        """Mass properties at uniform density giving ``mass`` kg (from the mesh, else the pieces)."""
+        if self.mesh is not None:
+            volume = float(self.mesh.volume)
+            props = self.mesh.mass_properties
+            com, inertia = np.asarray(props["center_mass"]), np.asarray(props["inertia"]) * (mass / volume) / props["density"]
+        else:
+            meshes = [trimesh.Trimesh(p.vertices, ConvexHull(p.vertices).simplices).convex_hull for p in self.pieces]
+            volume = float(sum(m.volume for m in meshes))
+            com = sum(m.volume * m.center_mass for m in meshes) / volume
+            inertia = np.zeros((3, 3))
+            for m in meshes:
+                m_i = mass * m.volume / volume
+                d = m.center_mass - com
+                inertia += m.moment_inertia * m_i / m.volume + m_i * (d @ d * np.eye(3) - np.outer(d, d))
+        return MassProperties(mass=mass, volume=volume, center_of_mass=com, inertia=inertia)
+
+    def transformed(self, T: np.ndarray) -> "ObjectGeometry":
+        """The same geometry moved rigidly by the 4×4 transform ``T``."""
+        T = np.asarray(T, dtype=float)
+        R, t = T[:3, :3], T[:3, 3]
+        mesh = None
+        if self.mesh is not None:
+            mesh = self.mesh.copy()
+            mesh.apply_transform(T)
+        pieces = [ConvexPiece.from_points(p.vertices @ R.T + t) for p in self.pieces]
+        g = ObjectGeometry(self.name, mesh, pieces, self.surface_points @ R.T + t, self.surface_normals @ R.T, self.conservative, self.timings, self.spacing)
+        if hasattr(self, "voxel_pitch"):
+            g.voxel_pitch = self.voxel_pitch
+        return g

@@ -1,0 +1,131 @@
+"""Single-view partial point clouds, the way DVGG makes them.
+
+A depth camera at a random pose looks at the object; every pixel's ray is cast against the mesh
+(``mujoco.mj_multiRay``, exact ray–triangle tests, no OpenGL needed), hits are back-projected to
+points in the camera frame (OpenCV convention: x right, y down, z forward), and the origin is
+moved to the centroid of the partial cloud (DVGG's two modifications). Optional Gaussian noise
+perturbs each depth along its ray. Deterministic for a seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+
+from optigrasp.errors import InvalidConfig, InvalidMesh
+
+__all__ = ["CameraConfig", "PartialView", "partial_view"]
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraConfig:
+    """Depth camera.
+
+    Attributes:
+        width, height: image size, pixels.
+        fovy_deg: vertical field of view, degrees.
+        distance_m: range (lo, hi) of the camera's distance to the object centre, m.
+        depth_noise_m: standard deviation of Gaussian depth noise, m (0: none).
+    """
+
+    width: int = 320
+    height: int = 240
+    fovy_deg: float = 45.0
+    distance_m: tuple[float, float] = (0.4, 0.6)
+    depth_noise_m: float = 0.0
+
+    def __post_init__(self):
+        if self.width < 8 or self.height < 8:
+            raise InvalidConfig("camera image must be at least 8×8 pixels")
+        if not 1.0 <= self.fovy_deg <= 170.0:
+            raise InvalidConfig(f"fovy_deg must be in [1, 170]; got {self.fovy_deg}")
+        lo, hi = self.distance_m
+        if not 0.05 <= lo <= hi:
+            raise InvalidConfig(f"distance_m must satisfy 0.05 <= lo <= hi; got {self.distance_m}")
+        if self.depth_noise_m < 0:
+            raise InvalidConfig("depth_noise_m must be >= 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class PartialView:
+    """A partial cloud and where it came from.
+
+    Attributes:
+        points: (N, 3) points in the cloud frame: the camera frame shifted to the cloud's centroid.
+        normals: (N, 3) surface normals at the points (from the mesh), cloud frame.
+        camera_pose: (4, 4) pose of the camera frame in the object frame.
+        centroid: (3,) centroid of the hits in the camera frame (the shift).
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    camera_pose: np.ndarray
+    centroid: np.ndarray
+
+    @property
+    def cloud_to_object(self) -> np.ndarray:
+        """(4, 4) transform from the cloud frame to the object frame."""
+        T = np.eye(4)
+        T[:3, 3] = self.centroid
+        return self.camera_pose @ T
+
+    @property
+    def camera_position(self) -> np.ndarray:
+        """Camera centre in the cloud frame."""
+        return -self.centroid
+
+
+def _look_at(position: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
+    z = target - position
+    z /= np.linalg.norm(z)
+    up = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.95 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    c, s = np.cos(roll), np.sin(roll)
+    x, y = c * x + s * y, -s * x + c * y
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], axis=1)
+    T[:3, 3] = position
+    return T
+
+
+def partial_view(mesh, seed: int, config: CameraConfig | None = None) -> PartialView:
+    """One depth view of ``mesh`` (a ``trimesh.Trimesh`` in the object frame) from a random camera."""
+    config = config or CameraConfig()
+    rng = np.random.default_rng(seed)
+    spec = mujoco.MjSpec()
+    spec.add_mesh(name="object", uservert=np.asarray(mesh.vertices, float).ravel(), userface=np.asarray(mesh.faces, int).ravel())
+    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname="object")
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+
+    centre = np.asarray(mesh.bounds, dtype=float).mean(axis=0)
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    position = centre + rng.uniform(*config.distance_m) * direction
+    T_cam = _look_at(position, centre, roll=rng.uniform(-np.pi, np.pi))
+
+    f = 0.5 * config.height / np.tan(np.radians(config.fovy_deg) / 2)
+    u, v = np.meshgrid(np.arange(config.width) + 0.5, np.arange(config.height) + 0.5)
+    rays_cam = np.stack([(u - config.width / 2) / f, (v - config.height / 2) / f, np.ones_like(u)], axis=-1).reshape(-1, 3)
+    rays_unit = rays_cam / np.linalg.norm(rays_cam, axis=1, keepdims=True)
+    rays_world = rays_unit @ T_cam[:3, :3].T
+    n = len(rays_world)
+    geomid = np.zeros(n, dtype=np.int32)
+    dist = np.zeros(n)
+    normal = np.zeros(3 * n)
+    mujoco.mj_multiRay(model, data, position, rays_world.ravel(), None, True, -1, geomid, dist, normal, n, 10.0)
+    hit = dist >= 0
+    if hit.sum() < 3:
+        raise InvalidMesh("the camera sees nothing of the object")
+    depth = dist[hit] * rays_unit[hit, 2]
+    if config.depth_noise_m > 0:
+        depth = depth + rng.normal(scale=config.depth_noise_m, size=depth.shape)
+    points_cam = rays_cam[hit] * depth[:, None]
+    normals_cam = normal.reshape(-1, 3)[hit] @ T_cam[:3, :3]
+    centroid = points_cam.mean(axis=0)
+    return PartialView(points=points_cam - centroid, normals=normals_cam, camera_pose=T_cam, centroid=centroid)

@@ -1,0 +1,67 @@
+"""PointCloud validation: every bad input gets its own error (or the documented repair)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from optigrasp.cloud import MIN_POINTS, PointCloud
+from optigrasp.errors import InvalidPointCloud, OptigraspError
+
+
+@pytest.fixture
+def good(rng):
+    p = rng.normal(size=(500, 3))
+    return 0.04 * p / np.linalg.norm(p, axis=1, keepdims=True)
+
+
+def test_good_cloud(good):
+    c = PointCloud(good)
+    assert c.points.shape == (500, 3) and c.points.dtype == np.float64 and c.n_duplicates_dropped == 0
+    with pytest.raises(ValueError):
+        c.points[0, 0] = 1.0
+    assert PointCloud(good.astype(np.float32)).points.dtype == np.float64
+    ints = np.unique(np.random.default_rng(0).integers(-50, 50, size=(300, 3)), axis=0)
+    assert PointCloud(ints / 1000).points.dtype == np.float64
+    with pytest.raises(InvalidPointCloud, match="millimetres"):  # integer millimetres are caught
+        PointCloud(ints)
+
+
+@pytest.mark.parametrize(
+    "make,match",
+    [
+        (lambda g: g[:, :2], r"shape \(N, 3\)"),
+        (lambda g: g.reshape(-1), r"shape \(N, 3\)"),
+        (lambda g: g.astype(complex), "real numbers"),
+        (lambda g: g > 0, "real numbers"),
+        (lambda g: np.array([["a", "b", "c"]] * 100), "real numbers"),
+        (lambda g: np.where(np.arange(500)[:, None] == 7, np.nan, g), "NaN or inf.*row 7"),
+        (lambda g: np.where(np.arange(500)[:, None] == 3, np.inf, g), "NaN or inf"),
+        (lambda g: g[: MIN_POINTS - 1], f"at least {MIN_POINTS}"),
+        (lambda g: np.repeat(g[:1], 500, axis=0) + 1e-9 * np.arange(500)[:, None], "coincident"),
+        (lambda g: np.outer(np.linspace(0, 0.1, 500), [1, 2, 3]), "collinear"),
+        (lambda g: np.c_[g[:, :2], np.zeros(500)], "planar"),
+        (lambda g: g * 1000, "millimetres"),
+    ],
+    ids=["2d", "flat", "complex", "bool", "strings", "nan", "inf", "too-few", "coincident", "collinear", "planar", "mm"],
+)
+def test_bad_clouds(good, make, match):
+    with pytest.raises(InvalidPointCloud, match=match) as e:
+        PointCloud(make(good))
+    assert isinstance(e.value, OptigraspError)
+
+
+def test_ragged_input():
+    with pytest.raises(InvalidPointCloud):
+        PointCloud([[0, 0, 0], [1, 2]])
+
+
+def test_duplicates_are_dropped(good):
+    c = PointCloud(np.concatenate([good, good[:40]]))
+    assert len(c) == 500 and c.n_duplicates_dropped == 40
+    np.testing.assert_array_equal(c.points, good)  # order of first appearance kept
+
+
+def test_too_few_after_duplicates(good):
+    with pytest.raises(InvalidPointCloud, match="distinct"):
+        PointCloud(np.repeat(good[:10], 20, axis=0))

@@ -1,0 +1,176 @@
+"""ObjectGeometry: convex pieces cover the mesh; distances against closed forms; clouds as objects."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from optigrasp.errors import InvalidMesh
+from optigrasp.geometry import ObjectGeometry
+from optigrasp.rotations import pose_to_matrix, random_quat
+
+
+def l_shape():
+    a = trimesh.creation.box([0.08, 0.03, 0.03])
+    b = trimesh.creation.box([0.03, 0.03, 0.08])
+    b.apply_translation([0.025, 0, 0.025])
+    return trimesh.boolean.union([a, b], engine="manifold")
+
+
+def box_sdf(p, half):
+    q = np.abs(p) - half
+    return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(1), 0)
+
+
+def cylinder_sdf(p, r, h):
+    q = np.c_[np.hypot(p[:, 0], p[:, 1]) - r, np.abs(p[:, 2]) - h]
+    return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(1), 0)
+
+
+def coverage(mesh, geometry, rng, n=20000):
+    p = rng.uniform(mesh.bounds[0], mesh.bounds[1], size=(n, 3))
+    in_mesh, in_pieces = mesh.contains(p), geometry.contains(p)
+    return (in_mesh & in_pieces).sum() / in_mesh.sum(), in_pieces.sum() / in_mesh.sum()
+
+
+def test_pieces_cover_a_nonconvex_mesh(rng):
+    mesh = l_shape()
+    g = ObjectGeometry.from_mesh(mesh)
+    covered, union_ratio = coverage(mesh, g, rng)
+    assert covered > 0.999
+    assert abs(union_ratio - 1) < 0.01
+    assert abs(g.pieces_volume / mesh.volume - 1) < 0.01
+
+
+@pytest.mark.slow
+def test_pieces_of_a_torus_are_within_a_few_percent(rng):
+    mesh = trimesh.creation.torus(0.04, 0.012, major_sections=48, minor_sections=20)
+    g = ObjectGeometry.from_mesh(mesh)
+    covered, union_ratio = coverage(mesh, g, rng)
+    assert covered > 0.999
+    assert 1.0 <= union_ratio < 1.06
+
+
+def test_convex_mesh_is_one_piece():
+    g = ObjectGeometry.from_mesh(trimesh.creation.box([0.04, 0.06, 0.1]))
+    assert len(g.pieces) == 1
+    assert g.pieces_volume == pytest.approx(0.04 * 0.06 * 0.1, rel=1e-9)
+
+
+@pytest.mark.parametrize(
+    "mesh,sdf",
+    [
+        (trimesh.creation.icosphere(4, radius=0.03), lambda p: np.linalg.norm(p, axis=1) - 0.03),
+        (trimesh.creation.box([0.04, 0.06, 0.1]), lambda p: box_sdf(p, np.array([0.02, 0.03, 0.05]))),
+        (trimesh.creation.cylinder(radius=0.03, height=0.1, sections=128), lambda p: cylinder_sdf(p, 0.03, 0.05)),
+    ],
+    ids=["sphere", "box", "cylinder"],
+)
+def test_signed_distance_against_closed_form(mesh, sdf, rng):
+    g = ObjectGeometry.from_mesh(mesh)
+    p = rng.uniform(-0.06, 0.06, size=(4000, 3))
+    true = sdf(p)
+    q = g.query(p)
+    err = np.abs(q.distance - true)
+    assert err.max() < 2.0e-3  # within the documented ~h (1.3 mm here) near edges
+    assert np.percentile(err, 90) < 1.0e-3
+    clear = np.abs(true) > 2e-3
+    assert np.all(np.sign(q.distance[clear]) == np.sign(true[clear]))  # the sign under penetration
+    # nearest points lie on the surface, and normals are unit
+    assert np.abs(sdf(q.nearest)).max() < 2.0e-3
+    np.testing.assert_allclose(np.linalg.norm(q.normal, axis=1), 1.0, atol=1e-9)
+
+
+def test_sphere_normals_point_outward(rng):
+    g = ObjectGeometry.from_mesh(trimesh.creation.icosphere(4, radius=0.03))
+    p = rng.normal(size=(500, 3))
+    p = 0.03 * p / np.linalg.norm(p, axis=1, keepdims=True) * rng.uniform(0.5, 1.5, size=(500, 1))
+    q = g.query(p)
+    radial = q.nearest / np.linalg.norm(q.nearest, axis=1, keepdims=True)
+    assert np.all(np.einsum("ij,ij->i", q.normal, radial) > 0.99)
+
+
+def test_mass_properties_of_a_box():
+    g = ObjectGeometry.from_mesh(trimesh.creation.box([0.04, 0.06, 0.1]))
+    mp = g.mass_properties(mass=0.1)
+    assert mp.volume == pytest.approx(2.4e-4)
+    np.testing.assert_allclose(mp.center_of_mass, 0, atol=1e-12)
+    expected = 0.1 / 12 * np.diag([0.06**2 + 0.1**2, 0.04**2 + 0.1**2, 0.04**2 + 0.06**2])
+    np.testing.assert_allclose(mp.inertia, expected, rtol=1e-9, atol=1e-12)
+
+
+def test_sample_is_deterministic_farthest_points():
+    g = ObjectGeometry.from_mesh(trimesh.creation.icosphere(4, radius=0.03))
+    a, b = g.sample(2048), g.sample(2048)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (2048, 3)
+    np.testing.assert_allclose(np.linalg.norm(a, axis=1), 0.03, atol=2e-4)
+
+
+def test_unrepairable_mesh_is_refused():
+    mesh = trimesh.creation.box([0.04, 0.04, 0.04])
+    open_box = trimesh.Trimesh(mesh.vertices, mesh.faces[:-4])  # two faces gone
+    with pytest.raises(InvalidMesh):
+        ObjectGeometry.from_mesh(trimesh.Trimesh(open_box.vertices, open_box.faces[::2]))
+    with pytest.raises(InvalidMesh, match="no such"):
+        ObjectGeometry.from_mesh("/nonexistent/mesh.obj")
+
+
+def test_moved_mesh_geometry_is_moved(rng):
+    mesh = l_shape()
+    g = ObjectGeometry.from_mesh(mesh)
+    T = pose_to_matrix(rng.normal(scale=0.1, size=3), random_quat(rng))
+    moved = g.transformed(T)
+    p = rng.uniform(-0.06, 0.06, size=(500, 3))
+    p_moved = p @ T[:3, :3].T + T[:3, 3]
+    np.testing.assert_allclose(moved.query(p_moved).distance, g.query(p).distance, atol=1e-12)
+    np.testing.assert_array_equal(moved.contains(p_moved), g.contains(p))
+
+
+# ---------------------------------------------------------------------- geometry from clouds
+
+
+@pytest.fixture(scope="module")
+def mug():
+    cup = trimesh.creation.revolve(np.array([[0, 0], [0.04, 0], [0.04, 0.1], [0.036, 0.1], [0.036, 0.004], [0, 0.004]]), sections=64)
+    g = ObjectGeometry.from_mesh(cup)
+    return cup, g
+
+
+def test_cloud_geometry_is_fast_and_conservative(mug, rng):
+    cup, g = mug
+    cloud = g.sample(2048)
+    c = ObjectGeometry.from_cloud(cloud)
+    assert sum(c.timings.values()) < 1.0
+    p = rng.uniform(g.bounds[0] - 0.02, g.bounds[1] + 0.02, size=(4000, 3))
+    d_mesh, d_cloud = g.query(p).distance, c.query(p).distance
+    inside = d_mesh < -1e-3
+    assert inside.sum() > 50 and np.all(d_cloud[inside] < 0)  # inside the volume reads negative
+    near = np.abs(d_mesh) < 0.02
+    assert np.median(np.abs(d_cloud - d_mesh)[near]) < 1e-3
+    outside = d_mesh > 0.01
+    assert (d_cloud[outside] > 0).mean() > 0.95  # and the cavity stays free
+
+
+def test_cloud_normals_point_out_of_the_solid(rng):
+    g = ObjectGeometry.from_mesh(trimesh.creation.icosphere(4, radius=0.04))
+    c = ObjectGeometry.from_cloud(g.sample(2048))
+    radial = c.surface_points / np.linalg.norm(c.surface_points, axis=1, keepdims=True)
+    assert np.all(np.einsum("ij,ij->i", c.surface_normals, radial) > 0.9)
+
+
+def test_moved_cloud_gives_moved_geometry(rng):
+    """Exactly so for an object without symmetric inertia (a blob); for a body of revolution
+    the principal axes in its symmetry plane are arbitrary, and the pieces differ by ~a voxel."""
+    from optigrasp.objects import load_object
+
+    g = load_object("blob_500")
+    cloud = g.sample(2048)
+    T = pose_to_matrix(rng.normal(scale=0.2, size=3), random_quat(rng))
+    a = ObjectGeometry.from_cloud(cloud)
+    b = ObjectGeometry.from_cloud(cloud @ T[:3, :3].T + T[:3, 3])
+    p = rng.uniform(g.bounds[0] - 0.02, g.bounds[1] + 0.02, size=(2000, 3))
+    np.testing.assert_allclose(b.query(p @ T[:3, :3].T + T[:3, 3]).distance, a.query(p).distance, atol=1e-9)
+    assert len(a.pieces) == len(b.pieces)
+    np.testing.assert_allclose(sorted(x.volume for x in b.pieces), sorted(x.volume for x in a.pieces), rtol=1e-6)
