@@ -17,7 +17,7 @@ import numpy as np
 from optigrasp.errors import RenderUnavailable
 from optigrasp.mjcf import ROOT_JOINT
 
-__all__ = ["RenderConfig", "SceneBuilder", "render_hand", "save_png", "tile_images"]
+__all__ = ["RenderConfig", "SceneBuilder", "render_hand", "render_grasp", "save_png", "tile_images"]
 
 OBJECT_RGBA = (0.25, 0.55, 0.95, 0.55)
 CONTACT_RGBA = (0.95, 0.15, 0.1, 1.0)
@@ -165,6 +165,34 @@ def render_hand(hand, wrist_pos, wrist_quat, joints, config: RenderConfig | None
     if show_contacts:
         builder.add_markers(hand.contact_points(t, q, th))
     lowest = min(float((T[:3, 3])[2]) for T in hand.geom_poses(t, q, th)) - 0.05
+    model = builder.compile(floor_z=lowest)
+    data = _hand_qpos(hand, model, t, q, th)
+    focus = np.array([g for g in range(model.ngeom) if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_PLANE and model.geom_group[g] < 3])
+    return render_frame(model, data, config, focus)
+
+
+def render_grasp(hand, obj, grasps, index: int, config: RenderConfig | None = None, contact_distance: float = 0.002) -> np.ndarray:
+    """Picture of grasp ``index`` of ``grasps`` on ``obj`` (ObjectGeometry): the object
+    translucent blue, the hand at its grasp posture, hand–object contacts (within
+    ``contact_distance`` m, found by MuJoCo on the convex pieces) as red spheres."""
+    from optigrasp.evaluation.judge import JudgeConfig
+    from optigrasp.evaluation.scene import GraspScene
+
+    config = config or RenderConfig()
+    t, q, th = grasps.wrist_pos[index], grasps.wrist_quat[index], grasps.joints[index]
+    scene = GraspScene(hand, obj, JudgeConfig(), gravity=False, object_margin=contact_distance)
+    scene.reset(t, q, th)
+    contacts = [c[2] for c in scene.hand_object_contacts() if c[1] < contact_distance]
+    builder = SceneBuilder(hand)
+    if obj.mesh is not None:
+        builder.add_object_mesh(obj.mesh.vertices, obj.mesh.faces)
+    else:
+        for i, piece in enumerate(obj.pieces):
+            builder.spec.add_mesh(name=f"piece_{i}", uservert=piece.vertices.ravel())
+            builder.spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname=f"piece_{i}", rgba=list(OBJECT_RGBA), contype=0, conaffinity=0)
+    if contacts:
+        builder.add_markers(np.array(contacts), radius=0.003)
+    lowest = min(float(obj.bounds[0][2]), min(float(T[2, 3]) for T in hand.geom_poses(t, q, th))) - 0.05
     model = builder.compile(floor_z=lowest)
     data = _hand_qpos(hand, model, t, q, th)
     focus = np.array([g for g in range(model.ngeom) if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_PLANE and model.geom_group[g] < 3])

@@ -98,6 +98,85 @@ def _cmd_objects(args) -> int:
     return 0
 
 
+def _object_geometry(spec: str):
+    """An ObjectGeometry from a mesh path or the name of a bundled object."""
+    from optigrasp.geometry import ObjectGeometry
+    from optigrasp.objects import load_object, object_sets
+
+    if spec in object_sets()["objects"]:
+        return load_object(spec), spec
+    return ObjectGeometry.from_mesh(spec), spec
+
+
+def _load_grasps(path: str, hand_name: str | None):
+    from optigrasp.errors import InvalidGraspFile
+    from optigrasp.grasps import GraspSet
+    from optigrasp.hands import load_hand
+
+    grasps = GraspSet.load(path)
+    hand = load_hand(hand_name or grasps.hand)
+    if grasps.hand != hand.name:
+        raise InvalidGraspFile(f"{path} holds grasps of hand {grasps.hand!r}, not {hand.name!r}")
+    return grasps, hand
+
+
+def _cmd_eval(args) -> int:
+    from optigrasp.evaluation.judge import JudgeConfig, judge
+
+    grasps, hand = _load_grasps(args.grasps, args.hand)
+    obj, obj_spec = _object_geometry(args.object)
+    result = judge(hand, obj, grasps, JudgeConfig(setting=args.setting), workers=args.workers, progress=not args.json and sys.stderr.isatty())
+    out = pathlib.Path(args.grasps).with_suffix("")
+    out_path = result.save(out.parent / f"{out.name}.judge.npz")
+    summary = result.summary()
+    if args.json:
+        print(json.dumps(dict(summary, results=str(out_path))))
+        return 0
+    print(f"{len(grasps)} grasps of {hand.name} on {obj_spec} ({args.setting} setting)")
+    print(f"{'#':>4} {'ok':>3} {'fail':>20} {'move mm':>8} {'turn °':>7} {'pen mm':>7} {'vol cm³':>8} {'self mm':>8} {'eps':>6} {'links':>5}")
+    for i in range(len(result)):
+        print(
+            f"{i:4d} {'yes' if result.success[i] else 'no':>3} {result.failure[i]:>20} {1e3 * result.object_translation_m[i]:8.1f} "
+            f"{result.object_rotation_deg[i]:7.1f} {result.penetration_depth_mm[i]:7.2f} {result.penetration_volume_cm3[i, 0]:8.3f} "
+            f"{result.self_penetration_mm[i]:8.2f} {result.epsilon[i]:6.3f} {result.contact_count[i]:5d}"
+        )
+    print(
+        f"success {100 * summary['success_rate']:.1f} %; penetration max {summary['penetration_depth_mm_max']:.2f} mm, "
+        f"mean {summary['penetration_depth_mm_mean']:.2f} mm; ε mean {summary['epsilon_mean']:.3f}; "
+        f"{summary['seconds_per_grasp']:.2f} s per grasp"
+    )
+    print(f"per-grasp results: {out_path}")
+    return 0
+
+
+def _cmd_render(args) -> int:
+    from optigrasp.errors import InvalidGraspFile
+    from optigrasp.evaluation.render import RenderConfig, render_grasp, save_png, tile_images
+
+    grasps, hand = _load_grasps(args.grasps, args.hand)
+    obj, _ = _object_geometry(args.object)
+    if args.grid:
+        n = min(args.grid, len(grasps))
+        cfg = RenderConfig(width=args.width // min(n, 4) * 2, height=args.height // min(n, 4) * 2)
+        images = [render_grasp(hand, obj, grasps, i, cfg) for i in range(n)]
+        image = tile_images(images, columns=min(n, 4))
+    else:
+        if not 0 <= args.index < len(grasps):
+            raise InvalidGraspFile(f"--index {args.index} is out of range: the file holds {len(grasps)} grasps")
+        image = render_grasp(hand, obj, grasps, args.index, RenderConfig(width=args.width, height=args.height))
+    print(save_png(image, args.out))
+    return 0
+
+
+def _cmd_export(args) -> int:
+    from optigrasp.evaluation.export import export_dexgraspbench
+
+    grasps, _ = _load_grasps(args.grasps, None)
+    paths = export_dexgraspbench(grasps, args.object, args.out, obj_scale=args.scale)
+    print(f"wrote {len(paths)} grasp files to {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="optigrasp", description="Dexterous grasp planning for multi-finger hands.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
@@ -123,6 +202,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", nargs="?")
     p.add_argument("--json", action="store_true", help='with list: {"train": [...], "validation": [...]}')
     p.set_defaults(func=_cmd_objects)
+
+    p = sub.add_parser("eval", help="judge grasps in MuJoCo (PROTOCOL.md) and print their metrics")
+    p.add_argument("grasps", help="a grasp file (.npz)")
+    p.add_argument("--object", required=True, help="the object's mesh file, or the name of a bundled object")
+    p.add_argument("--hand", help="hand name (default: the one in the grasp file)")
+    p.add_argument("--setting", choices=["fc", "seed"], default="fc")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--json", action="store_true", help="print one JSON line of aggregates")
+    p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser("render", help="picture of a grasp (or a grid of grasps) on its object")
+    p.add_argument("grasps")
+    p.add_argument("--object", required=True)
+    p.add_argument("--hand")
+    p.add_argument("--out", required=True, help="PNG file to write")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--index", type=int, default=0)
+    group.add_argument("--grid", type=int, help="the first N grasps in a grid")
+    p.add_argument("--width", type=int, default=800)
+    p.add_argument("--height", type=int, default=600)
+    p.set_defaults(func=_cmd_render)
+
+    p = sub.add_parser("export", help="write grasps in DexGraspBench's format (one .npz per grasp)")
+    p.add_argument("grasps")
+    p.add_argument("--object", required=True, help="obj_path to record (DexGraspBench's object folder)")
+    p.add_argument("--scale", type=float, default=1.0, help="obj_scale to record")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=_cmd_export)
     return parser
 
 

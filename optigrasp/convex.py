@@ -20,7 +20,7 @@ import numpy as np
 import trimesh
 
 from optigrasp import assets
-from optigrasp.errors import InvalidConfig
+from optigrasp.errors import InvalidConfig, InvalidMesh
 from optigrasp.grasps import atomic_write_npz
 
 __all__ = ["CoacdConfig", "decompose", "mesh_key", "cache_dirs", "SHIPPED_PIECES_DIR"]
@@ -84,6 +84,39 @@ def _is_convex(mesh: trimesh.Trimesh) -> bool:
     return abs(mesh.convex_hull.volume - mesh.volume) <= 1e-3 * mesh.convex_hull.volume
 
 
+def _coacd(vertices: np.ndarray, faces: np.ndarray, config: CoacdConfig, seed: int) -> list[np.ndarray]:
+    import coacd
+
+    coacd.set_log_level("error")
+    parts = coacd.run_coacd(
+        coacd.Mesh(vertices, faces),
+        threshold=config.threshold,
+        preprocess_resolution=config.preprocess_resolution,
+        mcts_iterations=config.mcts_iterations,
+        mcts_max_depth=config.mcts_max_depth,
+        mcts_nodes=config.mcts_nodes,
+        max_convex_hull=config.max_convex_hull,
+        seed=seed,
+    )
+    return [np.asarray(trimesh.Trimesh(v, f).convex_hull.vertices, dtype=float) for v, f in parts if len(v) >= 4]
+
+
+def _coacd_guarded(vertices: np.ndarray, faces: np.ndarray, config: CoacdConfig) -> list[np.ndarray]:
+    """coacd in a child process: coacd aborts the process on some meshes ("unexpected code path
+    was hit"); then it is retried with the next two seeds before giving up."""
+    import concurrent.futures
+    import multiprocessing
+    from concurrent.futures.process import BrokenProcessPool
+
+    for seed in (config.seed, config.seed + 1, config.seed + 2):
+        with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
+            try:
+                return pool.submit(_coacd, vertices, faces, config, seed).result()
+            except BrokenProcessPool:
+                log.warning("coacd crashed (seed %d); retrying", seed)
+    raise InvalidMesh("coacd failed on this mesh with three seeds; simplify or repair the mesh")
+
+
 def decompose(mesh: trimesh.Trimesh, config: CoacdConfig | None = None, write_to: pathlib.Path | None = None) -> list[np.ndarray]:
     """Convex pieces of a watertight mesh, as a list of (m_i, 3) hull vertex arrays.
 
@@ -100,21 +133,8 @@ def decompose(mesh: trimesh.Trimesh, config: CoacdConfig | None = None, write_to
     if _is_convex(mesh):
         pieces = [np.asarray(mesh.convex_hull.vertices, dtype=float)]
     else:
-        import coacd
-
-        coacd.set_log_level("error")
         log.info("coacd on a %d-face mesh (cache miss %s)", len(mesh.faces), key)
-        parts = coacd.run_coacd(
-            coacd.Mesh(np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=int)),
-            threshold=config.threshold,
-            preprocess_resolution=config.preprocess_resolution,
-            mcts_iterations=config.mcts_iterations,
-            mcts_max_depth=config.mcts_max_depth,
-            mcts_nodes=config.mcts_nodes,
-            max_convex_hull=config.max_convex_hull,
-            seed=config.seed,
-        )
-        pieces = [np.asarray(trimesh.Trimesh(v, f).convex_hull.vertices, dtype=float) for v, f in parts if len(v) >= 4]
+        pieces = _coacd_guarded(np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=int), config)
     target = (write_to or dirs[-1]) / f"{key}.npz"
     _save(target, pieces)
     return pieces

@@ -206,10 +206,11 @@ class GraspSet:
             raise InvalidGraspFile(f"{path}: not a readable .npz file (not a zip archive)")
         try:
             with np.load(path, allow_pickle=False) as data:
-                missing = [k for k in GRASP_FILE_KEYS if k not in data.files]
+                missing = [k for k in GRASP_FILE_KEYS if k not in data.files and k != "meta"]
                 if missing:
                     raise InvalidGraspFile(f"{path}: missing keys {missing} (a grasp file needs {list(GRASP_FILE_KEYS)})")
-                arrays = {k: data[k] for k in GRASP_FILE_KEYS}
+                arrays = {k: data[k] for k in GRASP_FILE_KEYS if k in data.files}
+                arrays.setdefault("meta", np.array("{}"))  # meta is optional: files from elsewhere lack it
         except (zipfile.BadZipFile, OSError, EOFError) as e:
             raise InvalidGraspFile(f"{path}: not a readable .npz file ({e})") from None
         except ValueError as e:  # object arrays need pickle, which is refused

@@ -1,0 +1,197 @@
+"""The MuJoCo judge: hand-made grasps, DexGraspBench's verdicts, metrics with known answers."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import trimesh
+
+from optigrasp import GraspSet
+from optigrasp.errors import InvalidConfig
+from optigrasp.evaluation.export import dexgraspbench_records, export_dexgraspbench
+from optigrasp.evaluation.judge import Judge, JudgeConfig, judge
+from optigrasp.evaluation.metrics import coverage_rate, diversity, epsilon_q1, penetration_volume
+from optigrasp.geometry import ObjectGeometry
+
+CASES = pathlib.Path(__file__).resolve().parents[2] / "shared" / "judge-cases"
+
+
+@pytest.fixture(scope="module")
+def sphere_case():
+    from optigrasp.hands import load_hand
+
+    grasps = GraspSet.load(CASES / "allegro_sphere.npz")
+    obj = ObjectGeometry.from_mesh(CASES / "sphere6cm.obj")
+    return load_hand("allegro"), obj, grasps
+
+
+@pytest.fixture(scope="module")
+def sphere_judge(sphere_case):
+    hand, obj, _ = sphere_case
+    return Judge(hand, obj)
+
+
+def moved(grasps: GraspSet, offset) -> GraspSet:
+    o = np.asarray(offset, dtype=float)
+    return GraspSet(
+        hand=grasps.hand, joint_names=grasps.joint_names,
+        wrist_pos=grasps.wrist_pos + o, wrist_quat=grasps.wrist_quat, joints=grasps.joints,
+        pregrasp_wrist_pos=grasps.pregrasp_wrist_pos + o, pregrasp_wrist_quat=grasps.pregrasp_wrist_quat,
+        pregrasp_joints=grasps.pregrasp_joints, squeeze_joints=grasps.squeeze_joints,
+        score=grasps.score, status=grasps.status, meta=grasps.meta,
+    )
+
+
+def test_firm_wrap_succeeds_in_all_six_directions(sphere_case, sphere_judge):
+    _, _, grasps = sphere_case
+    r = sphere_judge(grasps.subset([0]))
+    assert r.success[0] and r.failure[0] == ""
+    assert r.object_translation_m[0] < 0.05 and r.object_rotation_deg[0] < 15
+    assert r.epsilon[0] > 0 and r.contact_count[0] >= 3
+
+
+def test_hand_far_from_the_object_fails(sphere_case, sphere_judge):
+    _, _, grasps = sphere_case
+    far = moved(grasps.subset([0]), [0.3, 0, 0])
+    r = sphere_judge(far)
+    assert not r.success[0] and r.failure[0] == "dropped"
+    assert r.contact_count[0] == 0 and r.epsilon[0] == 0.0 and r.penetration_depth_mm[0] == 0.0
+
+
+def test_hand_sunk_into_the_object_fails_the_penetration_check(sphere_case, sphere_judge):
+    hand, _, grasps = sphere_case
+    g = grasps.subset([0])
+    palm = hand.palm_normal_world(g.wrist_pos[0], g.wrist_quat[0], g.joints[0])
+    sunk = moved(g, 0.05 * palm)  # 5 cm further along the palm normal: the palm is inside
+    r = sphere_judge(sunk)
+    assert not r.success[0] and r.failure[0] == "initial_penetration"
+    assert r.penetration_depth_mm[0] > 10 and r.penetration_volume_cm3[0, 0] > 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case,mesh", [("allegro_sphere", "sphere6cm.obj"), ("allegro_cyl", "cyl6x12.obj")])
+def test_agrees_with_dexgraspbench(case, mesh):
+    from optigrasp.hands import load_hand
+
+    reference = json.loads((CASES / "dexgraspbench_reference.json").read_text())[case]
+    grasps = GraspSet.load(CASES / f"{case}.npz")
+    r = Judge(load_hand("allegro"), ObjectGeometry.from_mesh(CASES / mesh))(grasps)
+    assert r.success.tolist() == reference["dexgraspbench_success"]
+    assert r.success_rate == pytest.approx(reference["rate"])
+
+
+def test_same_results_with_one_and_two_workers(sphere_case):
+    hand, obj, grasps = sphere_case
+    g = grasps.subset(slice(0, 4))
+    a = judge(hand, obj, g, workers=1)
+    b = judge(hand, obj, g, workers=2)
+    for name in ("success", "failure", "object_translation_m", "object_rotation_deg", "penetration_depth_mm", "epsilon", "contact_count"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    np.testing.assert_array_equal(a.penetration_volume_cm3, b.penetration_volume_cm3)
+
+
+def test_seed_setting_runs(sphere_case, sphere_judge):
+    hand, obj, grasps = sphere_case
+    r = Judge(hand, obj, JudgeConfig(setting="seed"))(grasps.subset([0, 2]))
+    assert r.config.setting == "seed" and r.success.dtype == bool
+    assert r.success[0]  # the firm wrap holds under gravity and shaking
+    far = Judge(hand, obj, JudgeConfig(setting="seed"))(moved(grasps.subset([0]), [0.3, 0, 0]))
+    assert not far.success[0] and far.failure[0] == "slipped"
+
+
+def test_epsilon_closed_cases():
+    c = np.zeros(3)
+    # two opposing frictionless contacts cannot resist a tangential force
+    assert epsilon_q1(np.array([[0.03, 0, 0], [-0.03, 0, 0]]), np.array([[-1.0, 0, 0], [1.0, 0, 0]]), c, mu=0.0) == 0.0
+    # three fingers at 120° on the equator of a sphere, with friction: force closure
+    angles = np.radians([0, 120, 240])
+    p = 0.03 * np.c_[np.cos(angles), np.sin(angles), np.zeros(3)]
+    assert epsilon_q1(p, -p / 0.03, c, mu=0.5) > 0.01
+    # a single contact never closes
+    assert epsilon_q1(p[:1], -p[:1] / 0.03, c, mu=0.5) == 0.0
+
+
+def test_penetration_volume_of_a_box_overlap(allegro):
+    """The palm box pushed 10 mm into a 6 cm box object: overlap = 10 mm × the palm's face."""
+    t, q, th = np.zeros(3), np.array([1.0, 0, 0, 0]), allegro.clip_joints(allegro.open_posture)
+    poses = allegro.geom_poses(t, q, th)
+    palm = [i for i, g in enumerate(allegro.geoms) if g.body == allegro.palm_body][0]
+    geom, T = allegro.geoms[palm], poses[palm]
+    half_world = np.abs(T[:3, :3]) @ geom.size  # the palm box is axis-aligned at this pose
+    back = -allegro.palm_normal_world(t, q, th)  # push the object into the back of the palm
+    axis = int(np.argmax(np.abs(back)))
+    side = 0.06
+    centre = T[:3, 3] + back * (half_world[axis] + side / 2 - 0.010)
+    box = trimesh.creation.box([side] * 3)
+    box.apply_translation(centre)
+    obj = ObjectGeometry.from_mesh(box)
+    other = [i for i in range(len(allegro.geoms)) if i != palm]
+    assert Judge(allegro, obj).coal_penetration(t, q, th) == pytest.approx(0.010, abs=1e-6)
+    expected = 0.010 * np.prod([min(2 * half_world[k], side) for k in range(3) if k != axis])
+    from optigrasp.evaluation.metrics import object_voxels
+
+    for pitch in (0.002, 0.005):
+        vox = object_voxels(obj, pitch)
+        only_palm = penetration_volume(allegro, poses, vox, pitch)
+        assert only_palm == pytest.approx(expected, rel=0.25 if pitch == 0.005 else 0.12)
+    # no other link reaches the object
+    for i in other:
+        assert not np.any(np.all(np.abs(vox - poses[i][:3, 3]) < 0.005, axis=1))
+
+
+def test_coverage_and_diversity(sphere_case):
+    _, _, grasps = sphere_case
+    assert coverage_rate(grasps.wrist_pos, grasps.wrist_pos) == 1.0
+    assert coverage_rate(grasps.wrist_pos + 0.05, grasps.wrist_pos) == 0.0
+    d = diversity(grasps)
+    assert d["n"] == 12 and d["joint_std_mean_rad"] > 0
+    assert d["pca_cumulative_explained_variance"][-1] == pytest.approx(1.0, abs=1e-9) or len(d["pca_cumulative_explained_variance"]) == 10
+
+
+def test_bad_config():
+    with pytest.raises(InvalidConfig, match="fc, seed"):
+        JudgeConfig(setting="table")
+    with pytest.raises(InvalidConfig):
+        JudgeConfig(object_mass_kg=0)
+
+
+def test_export_to_dexgraspbench(sphere_case, tmp_path):
+    hand, _, grasps = sphere_case
+    recs = dexgraspbench_records(grasps, "objects/sphere", 1.0)
+    assert set(recs[0]) == {"obj_scale", "obj_pose", "obj_path", "pregrasp_qpos", "grasp_qpos", "squeeze_qpos"}
+    assert recs[0]["grasp_qpos"].shape == (7 + hand.n_joints,)
+    np.testing.assert_array_equal(recs[3]["grasp_qpos"][7:], grasps.joints[3])
+    np.testing.assert_array_equal(recs[3]["squeeze_qpos"][:7], recs[3]["grasp_qpos"][:7])
+    paths = export_dexgraspbench(grasps, "objects/sphere", tmp_path)
+    d = dict(np.load(paths[2], allow_pickle=False))
+    np.testing.assert_array_equal(d["pregrasp_qpos"], recs[2]["pregrasp_qpos"])
+    assert str(d["obj_path"]) == "objects/sphere"
+
+
+@pytest.mark.slow
+def test_cli_eval_json_and_render(tmp_path, sphere_case):
+    _, _, grasps = sphere_case
+    path = grasps.subset([0, 1]).save(tmp_path / "g.npz")
+    r = subprocess.run([sys.executable, "-m", "optigrasp.cli", "eval", str(path), "--object", str(CASES / "sphere6cm.obj"), "--json"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    for key in ("n_grasps", "success_rate", "penetration_depth_mm_max", "penetration_depth_mm_mean", "penetration_volume_cm3_mean",
+                "self_penetration_mm_max", "epsilon_mean", "contact_count_mean", "seconds_per_grasp"):
+        assert key in out
+    assert out["n_grasps"] == 2 and out["success_rate"] == 0.5
+    per_grasp = np.load(tmp_path / "g.judge.npz", allow_pickle=False)
+    assert per_grasp["success"].tolist() == [True, False]
+    r = subprocess.run([sys.executable, "-m", "optigrasp.cli", "render", str(path), "--object", str(CASES / "sphere6cm.obj"), "--out", str(tmp_path / "g.png"), "--width", "320", "--height", "240"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    from PIL import Image
+
+    img = np.asarray(Image.open(tmp_path / "g.png"))
+    blue = (img[..., 2] > img[..., 0] + 60) & (img[..., 2] > 120)
+    assert blue.mean() > 0.005  # the object is in the picture
+    r = subprocess.run([sys.executable, "-m", "optigrasp.cli", "eval", str(tmp_path / "missing.npz"), "--object", "x"], capture_output=True, text=True)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
