@@ -382,15 +382,17 @@ class Judge:
 
     # ------------------------------------------------------------------ entry
 
-    def judge_one(self, grasps: GraspSet, i: int) -> dict:
-        cfg = self.config
-        t0 = time.perf_counter()
+    def simulate(self, grasps: GraspSet, i: int) -> dict:
+        """The verdict of grasp ``i`` alone: initial penetration check, then the setting's test."""
         if self._initial_penetration(grasps, i):
-            row = {"success": False, "failure": "initial_penetration", "object_translation_m": np.nan, "object_rotation_deg": np.nan}
-        else:
-            ok, dt, da = (self._fc_test if cfg.setting == "fc" else self._seed_test)(grasps, i)
-            failure = "" if ok else ("dropped" if cfg.setting == "fc" else "slipped")
-            row = {"success": ok, "failure": failure, "object_translation_m": dt, "object_rotation_deg": da}
+            return {"success": False, "failure": "initial_penetration", "object_translation_m": np.nan, "object_rotation_deg": np.nan}
+        ok, dt, da = (self._fc_test if self.config.setting == "fc" else self._seed_test)(grasps, i)
+        failure = "" if ok else ("dropped" if self.config.setting == "fc" else "slipped")
+        return {"success": ok, "failure": failure, "object_translation_m": dt, "object_rotation_deg": da}
+
+    def judge_one(self, grasps: GraspSet, i: int) -> dict:
+        t0 = time.perf_counter()
+        row = self.simulate(grasps, i)
         t1 = time.perf_counter()
         row.update(self.static_metrics(grasps, i))
         row["seconds_simulation"] = t1 - t0

@@ -177,6 +177,48 @@ def _cmd_export(args) -> int:
     return 0
 
 
+def _cmd_datagen(args) -> int:
+    import shlex
+
+    from optigrasp.evaluation.datagen import run_datagen
+    from optigrasp.objects import resolve_object_names
+
+    if args.per_object < 1:
+        raise SystemExit("optigrasp: error: --per-object must be at least 1")
+    names = resolve_object_names(args.objects)
+    command = "optigrasp " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and sys.argv[0].endswith("optigrasp") else None
+    info = run_datagen(
+        args.hand, names, args.out, per_object=args.per_object, seed=args.seed, workers=args.workers,
+        backend=args.backend, progress=sys.stderr.isatty(), command=command,
+    )
+    _print_dataset_info(info, json_out=False)
+    print(f"wall time {info['seconds']:.0f} s")
+    return 0
+
+
+def _print_dataset_info(info: dict, json_out: bool) -> None:
+    import numpy as np
+
+    if json_out:
+        print(json.dumps({k: v for k, v in info.items()}))
+        return
+    print(f"hand {info['hand']}: {info['grasps']} grasps on {info['objects']} objects from {info['attempts']} attempts "
+          f"(acceptance {100 * info['acceptance_rate']:.1f} %)")
+    print("per taxonomy: " + ", ".join(f"{k} {v}" for k, v in info["per_taxonomy"].items()))
+    per_object = sorted(info["per_object"].items(), key=lambda kv: kv[1])
+    if per_object:
+        counts = np.array([v for _, v in per_object])
+        print(f"per object: min {counts.min()} ({per_object[0][0]}), median {int(np.median(counts))}, max {counts.max()} ({per_object[-1][0]})")
+
+
+def _cmd_dataset(args) -> int:
+    from optigrasp.dataset import GraspDataset
+
+    info = GraspDataset(args.dir).validate()
+    _print_dataset_info(info, args.json)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="optigrasp", description="Dexterous grasp planning for multi-finger hands.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
@@ -230,6 +272,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", type=float, default=1.0, help="obj_scale to record")
     p.add_argument("--out", required=True)
     p.set_defaults(func=_cmd_export)
+
+    p = sub.add_parser("datagen", help="generate (or continue) a grasp dataset in MuJoCo; resumable")
+    p.add_argument("--hand", default="allegro")
+    p.add_argument("--objects", required=True, help="a set name (train, validation) or comma-separated object names")
+    p.add_argument("--per-object", type=int, required=True, help="accepted grasps wanted per object")
+    p.add_argument("--out", required=True, help="dataset folder (created, or continued)")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--backend", choices=["local", "ray"], default="local")
+    p.set_defaults(func=_cmd_datagen)
+
+    p = sub.add_parser("dataset", help="validate a grasp dataset and print its counts")
+    p.add_argument("action", choices=["info"])
+    p.add_argument("dir")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_dataset)
     return parser
 
 

@@ -84,14 +84,15 @@ def _is_convex(mesh: trimesh.Trimesh) -> bool:
     return abs(mesh.convex_hull.volume - mesh.volume) <= 1e-3 * mesh.convex_hull.volume
 
 
-def _coacd(vertices: np.ndarray, faces: np.ndarray, config: CoacdConfig, seed: int) -> list[np.ndarray]:
+def _coacd(vertices: np.ndarray, faces: np.ndarray, config: CoacdConfig, seed: int, resolution: int, preprocess: str) -> list[np.ndarray]:
     import coacd
 
     coacd.set_log_level("error")
     parts = coacd.run_coacd(
         coacd.Mesh(vertices, faces),
         threshold=config.threshold,
-        preprocess_resolution=config.preprocess_resolution,
+        preprocess_resolution=resolution,
+        preprocess_mode=preprocess,
         mcts_iterations=config.mcts_iterations,
         mcts_max_depth=config.mcts_max_depth,
         mcts_nodes=config.mcts_nodes,
@@ -103,18 +104,23 @@ def _coacd(vertices: np.ndarray, faces: np.ndarray, config: CoacdConfig, seed: i
 
 def _coacd_guarded(vertices: np.ndarray, faces: np.ndarray, config: CoacdConfig) -> list[np.ndarray]:
     """coacd in a child process: coacd aborts the process on some meshes ("unexpected code path
-    was hit"); then it is retried with the next two seeds before giving up."""
+    was hit"); then it is retried with the next seed, a finer preprocessing resolution, and
+    without preprocessing, before giving up."""
     import concurrent.futures
     import multiprocessing
     from concurrent.futures.process import BrokenProcessPool
 
-    for seed in (config.seed, config.seed + 1, config.seed + 2):
+    res = config.preprocess_resolution
+    # the last try skips coacd's manifold preprocessing, which is where the aborts come from;
+    # the mesh is watertight already (ObjectGeometry.from_mesh checks it)
+    tries = ((config.seed, res, "auto"), (config.seed + 1, res, "auto"), (config.seed, res + 10, "auto"), (config.seed, res, "off"))
+    for seed, resolution, preprocess in tries:
         with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
             try:
-                return pool.submit(_coacd, vertices, faces, config, seed).result()
+                return pool.submit(_coacd, vertices, faces, config, seed, resolution, preprocess).result()
             except BrokenProcessPool:
-                log.warning("coacd crashed (seed %d); retrying", seed)
-    raise InvalidMesh("coacd failed on this mesh with three seeds; simplify or repair the mesh")
+                log.warning("coacd crashed (seed %d, resolution %d, preprocess %s); retrying", seed, resolution, preprocess)
+    raise InvalidMesh(f"coacd failed on this mesh {len(tries)} times (seeds and resolutions varied); simplify or repair the mesh")
 
 
 def decompose(mesh: trimesh.Trimesh, config: CoacdConfig | None = None, write_to: pathlib.Path | None = None) -> list[np.ndarray]:

@@ -44,6 +44,7 @@ __all__ = ["ObjectGeometry", "ConvexPiece", "SurfaceQuery", "MassProperties", "C
 
 log = logging.getLogger(__name__)
 _SIGN_NEIGHBOURS = 8
+_EYE4 = np.eye(4)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -168,6 +169,7 @@ class ObjectGeometry:
         lo = np.min([p.vertices.min(0) for p in self.pieces], axis=0)
         hi = np.max([p.vertices.max(0) for p in self.pieces], axis=0)
         self.bounds = np.stack([np.minimum(lo, self.surface_points.min(0)), np.maximum(hi, self.surface_points.max(0))])
+        self._piece_boxes = [(p.vertices.min(0), p.vertices.max(0)) for p in self.pieces]
 
     # ------------------------------------------------------------------ construction
 
@@ -337,6 +339,27 @@ class ObjectGeometry:
         for piece in self.pieces:
             inside |= piece.contains(p, tol)
         return inside
+
+    def shape_distance(self, shape, T: np.ndarray, reach: float, cutoff: float = np.inf):
+        """Smallest signed distance of a coal ``shape`` at pose ``T`` to the convex pieces.
+
+        Pieces whose bounding box is farther than ``reach`` (the shape's bounding radius) plus
+        ``cutoff`` from the shape's origin are skipped. Returns (distance m, point on the shape,
+        point on the object, unit normal from shape to object, piece index), or
+        (inf, None, None, None, -1) when every piece was skipped.
+        """
+        from optigrasp.collision import signed_distance
+
+        c = T[:3, 3]
+        best = (np.inf, None, None, None, -1)
+        margin = reach + cutoff
+        for k, (lo, hi) in enumerate(self._piece_boxes):
+            if np.any(c < lo - margin) or np.any(c > hi + margin):
+                continue
+            d, p1, p2, n = signed_distance(shape, T, self.pieces[k].shape, _EYE4)
+            if d < best[0]:
+                best = (d, p1, p2, n, k)
+        return best
 
     def sample(self, n: int = 2048) -> np.ndarray:
         """(n, 3) surface points by farthest point sampling of the surface samples (deterministic)."""

@@ -22,7 +22,7 @@ from optigrasp.errors import InvalidGrasp, InvalidHandMetadata, UnknownHand
 from optigrasp.kinematics.tree import KinematicTree
 from optigrasp.mjcf import ROOT_BODY, hand_spec_with_free_root, resolve_menagerie_xml
 
-__all__ = ["HandModel", "Actuator", "Coupling", "ContactCandidates", "load_hand", "known_hands", "metadata_path", "DEFAULT_HAND"]
+__all__ = ["HandModel", "Actuator", "Coupling", "ContactCandidates", "Taxonomy", "Finger", "load_hand", "known_hands", "metadata_path", "DEFAULT_HAND"]
 
 DEFAULT_HAND = "allegro"
 _HANDS_DIR = assets.path("hands")
@@ -76,6 +76,26 @@ class ContactCandidates:
 
     def __len__(self) -> int:
         return len(self.body)
+
+
+@dataclasses.dataclass(frozen=True)
+class Taxonomy:
+    """A grasp type as a joint synergy: each finger closes along start → end (rad, all joints)."""
+
+    name: str
+    description: str
+    start: np.ndarray
+    end: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class Finger:
+    """A finger: the subtree of one child of the palm (bodies, joints and collision geoms)."""
+
+    name: str
+    bodies: tuple[int, ...]
+    joints: tuple[int, ...]
+    geoms: tuple[int, ...]
 
 
 class HandModel:
@@ -170,12 +190,37 @@ class HandModel:
                 normal=np.array([p["normal"] for p in cp], dtype=float).reshape(-1, 3),
                 link=tuple(p["body"] for p in cp),
             )
+            taxonomies = []
+            for tname, t in md.get("taxonomies", {}).items():
+                for key in ("start", "end"):
+                    missing = sorted(set(names) - set(t[key]))
+                    if missing:
+                        raise InvalidHandMetadata(f"{self.name}: taxonomy {tname!r} {key} lacks joints {missing}")
+                start = np.clip([float(t["start"][n]) for n in names], self.joint_lower, self.joint_upper)
+                end = np.clip([float(t["end"][n]) for n in names], self.joint_lower, self.joint_upper)
+                taxonomies.append(Taxonomy(tname, t.get("description", ""), start, end))
+            self.taxonomies = tuple(taxonomies)
         except KeyError as e:
             raise InvalidHandMetadata(f"{self.name}: metadata lacks {e}") from None
         except ValueError as e:
             raise InvalidHandMetadata(f"{self.name}: {e}") from None
         for arr in (self.closing, self.open_posture, self.palm_normal):
             arr.setflags(write=False)
+
+    @functools.cached_property
+    def fingers(self) -> tuple[Finger, ...]:
+        """The palm's child subtrees, each with its bodies, joints and collision geoms."""
+        tree = self.tree
+        out = []
+        for root in (b for b in range(tree.n_bodies) if tree.parent[b] == self.palm_body):
+            bodies = [root]
+            for b in range(root + 1, tree.n_bodies):
+                if tree.parent[b] in bodies:
+                    bodies.append(b)
+            joints = tuple(int(tree.joint[b]) for b in bodies if tree.joint[b] >= 0)
+            geoms = tuple(i for i, g in enumerate(self.geoms) if g.body in bodies)
+            out.append(Finger(tree.body_names[root], tuple(bodies), joints, geoms))
+        return tuple(out)
 
     # ------------------------------------------------------------------ basic facts
 

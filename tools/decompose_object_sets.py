@@ -27,7 +27,11 @@ def one(name: str) -> tuple[str, int, float]:
     if (SHIPPED_PIECES_DIR / f"{mesh_key(mesh, CoacdConfig())}.npz").is_file():
         return name, -1, 0.0
     t = time.perf_counter()
-    pieces = decompose(mesh, write_to=SHIPPED_PIECES_DIR)
+    try:
+        pieces = decompose(mesh, write_to=SHIPPED_PIECES_DIR)
+    except Exception as e:  # report and go on with the other objects
+        print(f"{name}: FAILED {e}", file=sys.stderr, flush=True)
+        return name, -2, time.perf_counter() - t
     return name, len(pieces), time.perf_counter() - t
 
 
@@ -39,7 +43,7 @@ def main() -> int:
     names = sets["validation"] + sets["train"]
     with cf.ProcessPoolExecutor(args.workers) as pool:
         for i, (name, n, dt) in enumerate(pool.map(one, names), 1):
-            print(f"{i}/{len(names)} {name}: " + ("cached" if n < 0 else f"{n} pieces in {dt:.1f} s"), flush=True)
+            print(f"{i}/{len(names)} {name}: " + ("cached" if n == -1 else "failed" if n == -2 else f"{n} pieces in {dt:.1f} s"), flush=True)
     return 0
 
 

@@ -1,0 +1,144 @@
+"""Dataset generation: atomic shards, resumption, determinism across workers, replayed verdicts."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from optigrasp.dataset import GraspDataset, shard_path
+from optigrasp.errors import InvalidDataset
+from optigrasp.evaluation import datagen
+from optigrasp.evaluation.datagen import DatagenConfig, GraspSampler, run_datagen, sample_grasps
+from optigrasp.evaluation.judge import Judge, JudgeConfig
+
+CFG = DatagenConfig(attempts_per_shard=10, max_shards_per_object=3)
+OBJECTS = ["cylinder_v00", "box_v00"]
+
+
+def shard_arrays(root):
+    out = {}
+    ds = GraspDataset(root)
+    for s in ds.shards():
+        out[(s.object, s.index)] = (s.grasps.wrist_pos.copy(), s.grasps.joints.copy(), s.taxonomy.copy(), s.attempts)
+    return out
+
+
+def assert_same(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        for x, y in zip(a[k], b[k]):
+            np.testing.assert_array_equal(x, y)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ref")
+    info = run_datagen("allegro", OBJECTS, root, per_object=3, seed=7, workers=1, config=CFG)
+    return root, info
+
+
+def test_dataset_counts(reference):
+    root, info = reference
+    assert info["objects"] == 2 and info["grasps"] >= 3
+    assert info["grasps"] == sum(info["per_taxonomy"].values())
+    ds = GraspDataset(root)
+    assert ds.hand == "allegro" and len(ds.taxonomies) == 5
+    assert ds.validate()["grasps"] == info["grasps"]
+
+
+def test_same_seed_same_grasps_with_two_workers(reference, tmp_path):
+    root, _ = reference
+    run_datagen("allegro", OBJECTS, tmp_path, per_object=3, seed=7, workers=2, config=CFG)
+    assert_same(shard_arrays(root), shard_arrays(tmp_path))
+
+
+def test_resumed_run_equals_uninterrupted_run(reference, tmp_path, monkeypatch):
+    root, _ = reference
+    real = datagen.write_shard
+    calls = {"n": 0}
+
+    def dying(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt  # killed while writing the second shard
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(datagen, "write_shard", dying)
+    with pytest.raises(KeyboardInterrupt):
+        run_datagen("allegro", OBJECTS, tmp_path, per_object=3, seed=7, workers=1, config=CFG)
+    monkeypatch.setattr(datagen, "write_shard", real)
+    run_datagen("allegro", OBJECTS, tmp_path, per_object=3, seed=7, workers=1, config=CFG)
+    assert_same(shard_arrays(root), shard_arrays(tmp_path))
+
+
+def test_a_shard_interrupted_mid_write_is_never_read(reference, tmp_path, monkeypatch):
+    root, _ = reference
+    import numpy
+
+    real = numpy.savez_compressed
+
+    def half_written(f, **arrays):
+        f.write(b"PK\x03\x04 partial")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(numpy, "savez_compressed", half_written)
+    with pytest.raises(KeyboardInterrupt):
+        run_datagen("allegro", OBJECTS[:1], tmp_path, per_object=3, seed=7, workers=1, config=CFG)
+    monkeypatch.setattr(numpy, "savez_compressed", real)
+    assert not shard_path(tmp_path, OBJECTS[0], 0).exists()
+    assert not list((tmp_path / "shards" / OBJECTS[0]).glob("*.npz"))
+    run_datagen("allegro", OBJECTS, tmp_path, per_object=3, seed=7, workers=1, config=CFG)
+    assert_same(shard_arrays(root), shard_arrays(tmp_path))
+
+
+def test_other_settings_do_not_mix_into_a_dataset(reference):
+    root, _ = reference
+    with pytest.raises(InvalidDataset, match="other settings"):
+        run_datagen("allegro", OBJECTS, root, per_object=3, seed=8, workers=1, config=CFG)
+
+
+def test_accepted_grasps_pass_the_seed_test_when_replayed(reference):
+    from optigrasp.hands import load_hand
+    from optigrasp.objects import load_object
+
+    root, _ = reference
+    hand = load_hand("allegro")
+    for s in GraspDataset(root).shards():
+        if len(s.grasps):
+            r = Judge(hand, load_object(s.object), JudgeConfig(setting="seed"))(s.grasps)
+            assert r.success.all()
+
+
+def test_damaged_shard_is_reported(reference, tmp_path):
+    import shutil
+
+    root, _ = reference
+    copy = tmp_path / "copy"
+    shutil.copytree(root, copy)
+    first = next(iter(sorted((copy / "shards").rglob("*.npz"))))
+    first.write_bytes(b"garbage")
+    with pytest.raises(InvalidDataset, match="unreadable"):
+        GraspDataset(copy).validate()
+    with pytest.raises(InvalidDataset, match="no index"):
+        GraspDataset(tmp_path)
+
+
+def test_sampler_geometry(allegro):
+    from optigrasp.objects import load_object
+
+    s = GraspSampler(allegro, load_object("cylinder_v00"), CFG)
+    p, n = np.array([0.1, 0.0, 0.0]), np.array([1.0, 0.0, 0.0])
+    t, q, R = s.wrist_pose(p, n, angle=0.7, standoff=0.02)
+    np.testing.assert_allclose(R @ s.palm_normal, -n, atol=1e-12)
+    np.testing.assert_allclose(t + R @ s.palm_centre, p + 0.02 * n, atol=1e-12)
+
+
+def test_sampling_planner_returns_the_best(allegro):
+    from optigrasp.objects import load_object
+
+    best, stats = sample_grasps(allegro, load_object("cylinder_v00"), k=2, attempts=20, seed=3)
+    assert stats["attempts"] == 20 and len(best) == min(2, stats["accepted"])
+    assert np.all(np.diff(best.score) <= 0)
