@@ -56,13 +56,13 @@ class DatagenConfig:
         judge: the acceptance test (the judge's ``seed`` setting by default).
     """
 
-    standoffs_m: tuple[float, ...] = (0.0, 0.01, 0.02, 0.03, 0.045)
+    standoffs_m: tuple[float, ...] = (0.0, 0.01, 0.02, 0.03, 0.045, 0.06, 0.075, 0.09)
     in_plane_rotations: int = 8
     close_steps: int = 12
     contact_tolerance_m: float = 0.0005
     min_fingers_in_contact: int = 2
     attempts_per_shard: int = 40
-    max_shards_per_object: int = 10
+    max_shards_per_object: int = 25
     judge: JudgeConfig = dataclasses.field(default_factory=lambda: JudgeConfig(setting="seed"))
 
     def __post_init__(self):

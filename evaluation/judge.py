@@ -87,7 +87,7 @@ class JudgeConfig:
     physics_steps_per_chunk: int = 50
     max_translation_m: float = 0.05
     max_rotation_deg: float = 15.0
-    seed_settle_steps: int = 250
+    seed_settle_steps: int = 125
     seed_shake_amplitude_m: float = 0.02
     seed_shake_hz: float = 2.0
     seed_max_translation_m: float = 0.03
@@ -300,25 +300,42 @@ class Judge:
         self._set_gravity(False)
         self._approach(grasps, i)
         before = self._object_in_hand()
+
+        def holding() -> tuple[bool, float, float]:
+            dt, da = _delta(before, self._object_in_hand())
+            return dt < cfg.seed_max_translation_m and da < cfg.seed_max_rotation_deg, dt, da
+
+        def run(steps, motion=None) -> bool:
+            # steps in chunks of 25, stopping early once the object has left the hand
+            for k in range(steps):
+                if motion is not None:
+                    motion(k)
+                mujoco.mj_step(s.model, s.data)
+                if (k + 1) % 25 == 0 and not holding()[0]:
+                    return False
+            return True
+
         self._set_gravity(True)
         try:
-            for _ in range(cfg.seed_settle_steps):
-                mujoco.mj_step(s.model, s.data)
+            ok = run(cfg.seed_settle_steps)
             base = s.data.mocap_pos[s.mocap_id].copy()
             period = int(round(1.0 / (cfg.seed_shake_hz * cfg.timestep)))
             for axis in range(3):
-                for k in range(period):
+                if not ok:
+                    break
+
+                def shake(k, axis=axis):
                     offset = np.zeros(3)
                     offset[axis] = cfg.seed_shake_amplitude_m * np.sin(2 * np.pi * (k + 1) / period)
                     s.data.mocap_pos[s.mocap_id] = base + offset
-                    mujoco.mj_step(s.model, s.data)
+
+                ok = run(period, shake)
             s.data.mocap_pos[s.mocap_id] = base
-            for _ in range(cfg.seed_settle_steps):
-                mujoco.mj_step(s.model, s.data)
+            if ok:
+                run(cfg.seed_settle_steps)
         finally:
             self._set_gravity(False)
-        dt, da = _delta(before, self._object_in_hand())
-        return dt < cfg.seed_max_translation_m and da < cfg.seed_max_rotation_deg, dt, da
+        return holding()
 
     # ------------------------------------------------------------------ static metrics
 

@@ -19,6 +19,7 @@ from optigrasp.rotations import quat_to_matrix
 __all__ = ["HandGeom", "hand_geoms", "coal_convex", "coal_transform", "signed_distance"]
 
 _GT = mujoco.mjtGeom
+_REQUESTS: dict[float, coal.DistanceRequest] = {}  # read-only after creation, one per tolerance
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -79,10 +80,13 @@ def signed_distance(shape1, T1: np.ndarray, shape2, T2: np.ndarray, tolerance: f
     misreports depth for about 30 % of sphere centres inside the cylinder (−19.6 mm for a true
     −11.1 mm); it is exact whenever the centre is outside.
     """
-    req = coal.DistanceRequest()
-    req.enable_signed_distance = True
-    req.gjk_tolerance = tolerance
-    req.epa_tolerance = tolerance
+    req = _REQUESTS.get(tolerance)
+    if req is None:
+        req = coal.DistanceRequest()
+        req.enable_signed_distance = True
+        req.gjk_tolerance = tolerance
+        req.epa_tolerance = tolerance
+        _REQUESTS[tolerance] = req
     res = coal.DistanceResult()
     d = coal.distance(shape1, coal_transform(T1), shape2, coal_transform(T2), req, res)
     return float(d), np.array(res.getNearestPoint1()), np.array(res.getNearestPoint2()), np.array(res.normal)

@@ -169,7 +169,8 @@ class ObjectGeometry:
         lo = np.min([p.vertices.min(0) for p in self.pieces], axis=0)
         hi = np.max([p.vertices.max(0) for p in self.pieces], axis=0)
         self.bounds = np.stack([np.minimum(lo, self.surface_points.min(0)), np.maximum(hi, self.surface_points.max(0))])
-        self._piece_boxes = [(p.vertices.min(0), p.vertices.max(0)) for p in self.pieces]
+        self._piece_lo = np.array([p.vertices.min(0) for p in self.pieces])
+        self._piece_hi = np.array([p.vertices.max(0) for p in self.pieces])
 
     # ------------------------------------------------------------------ construction
 
@@ -351,14 +352,13 @@ class ObjectGeometry:
         from optigrasp.collision import signed_distance
 
         c = T[:3, 3]
-        best = (np.inf, None, None, None, -1)
         margin = reach + cutoff
-        for k, (lo, hi) in enumerate(self._piece_boxes):
-            if np.any(c < lo - margin) or np.any(c > hi + margin):
-                continue
+        near = np.flatnonzero(np.all((c >= self._piece_lo - margin) & (c <= self._piece_hi + margin), axis=1))
+        best = (np.inf, None, None, None, -1)
+        for k in near:
             d, p1, p2, n = signed_distance(shape, T, self.pieces[k].shape, _EYE4)
             if d < best[0]:
-                best = (d, p1, p2, n, k)
+                best = (d, p1, p2, n, int(k))
         return best
 
     def sample(self, n: int = 2048) -> np.ndarray:
