@@ -1,0 +1,88 @@
+"""Settings of the refinement NLP. Every field has its unit; defaults are what the benchmark
+(benchmarks/bench_refine.py) runs."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from optigrasp.errors import InvalidConfig
+
+__all__ = ["RefineConfig"]
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineConfig:
+    """Terms, constraints and solver settings of the refinement.
+
+    Seed's terms (DVGG): ``lambda_ce`` × contact energy (Σ over contact candidates of their
+    distance above ``contact_threshold_m``, m); ``lambda_d`` × proximity to the prior
+    (‖δt‖²/σ_t² + ‖δω‖²/σ_ω² + ‖θ − θ₀‖²/σ_θ², with σ in ``proximity_scale_m`` and
+    ``proximity_scale_rad``); penetration as hard constraints (signed distance ≥ −``epsilon_m``).
+
+    Added: ``lambda_touch`` × Σ over fingers of ((d_f − ``touch_gap_m``) / ``touch_scale_m``)²,
+    d_f the distance
+    of the finger's contact candidate nearest the object — on any of its links
+    (``touch_links="finger"``) or on its fingertip and distal links only (``"pad"``): every
+    finger comes to ``touch_gap_m`` of the surface (the judge's squeeze closes the gap; fingers
+    already pressing at the grasp posture push a free object away while the hand closes).
+
+    Constraints: penetration planes linearized at every outer iteration, for the object pieces
+    within ``activation_m`` of a geom, at its key points (≤ ``max_key_points`` of them); per link the
+    ``penetration_slots_per_body`` most critical (key point, plane) rows enter the NLP, kept
+    ``solver_margin_m`` inside the limit, each with an elastic slack priced at ``lambda_slack``
+    per metre; self-collision between the ``self_slots`` closest non-adjacent link pairs within
+    ``activation_m``, ≥ −``self_epsilon_m``.
+
+    Outer loop: at most ``max_outer`` linearizations; trust region ``trust_translation_m``,
+    ``trust_rotation_rad``, ``trust_joint_rad`` per iteration; stop when the step is below
+    ``step_tolerance`` (max-norm, m and rad). IPOPT: ``ipopt_tol``, ``ipopt_constr_viol_tol``,
+    ``ipopt_max_iter``.
+    """
+
+    contact_threshold_m: float = 0.02
+    lambda_ce: float = 20.0
+    lambda_d: float = 1.0
+    proximity_scale_m: float = 0.01
+    proximity_scale_rad: float = 0.1
+    lambda_touch: float = 10.0
+    touch_scale_m: float = 0.01
+    touch_links: str = "finger"
+    touch_gap_m: float = 0.002
+    epsilon_m: float = 0.001
+    solver_margin_m: float = 0.0005
+    activation_m: float = 0.02
+    penetration_slots_per_body: int = 3
+    max_key_points: int = 12
+    lambda_slack: float = 1.0e4
+    self_slots: int = 6
+    self_epsilon_m: float = 0.001
+    max_outer: int = 4
+    trust_translation_m: float = 0.02
+    trust_rotation_rad: float = 0.2
+    trust_joint_rad: float = 0.3
+    step_tolerance: float = 1.0e-3
+    ipopt_tol: float = 1.0e-3
+    ipopt_constr_viol_tol: float = 1.0e-6
+    ipopt_max_iter: int = 60
+
+    def __post_init__(self):
+        for name in ("contact_threshold_m", "proximity_scale_m", "proximity_scale_rad", "touch_scale_m", "epsilon_m",
+                     "activation_m", "trust_translation_m", "trust_rotation_rad", "trust_joint_rad", "step_tolerance",
+                     "ipopt_tol", "ipopt_constr_viol_tol"):
+            if not getattr(self, name) > 0:
+                raise InvalidConfig(f"{name} must be > 0; got {getattr(self, name)}")
+        for name in ("lambda_ce", "lambda_d", "lambda_touch", "lambda_slack", "solver_margin_m", "self_epsilon_m"):
+            if getattr(self, name) < 0:
+                raise InvalidConfig(f"{name} must be >= 0; got {getattr(self, name)}")
+        if self.solver_margin_m >= self.epsilon_m:
+            raise InvalidConfig("solver_margin_m must be smaller than epsilon_m")
+        for name in ("penetration_slots_per_body", "max_key_points", "max_outer", "ipopt_max_iter"):
+            if int(getattr(self, name)) < 1:
+                raise InvalidConfig(f"{name} must be >= 1")
+        if self.touch_links not in ("finger", "pad"):
+            raise InvalidConfig(f"touch_links must be 'finger' or 'pad'; got {self.touch_links!r}")
+        if self.self_slots < 0:
+            raise InvalidConfig("self_slots must be >= 0")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)

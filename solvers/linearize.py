@@ -1,0 +1,255 @@
+"""Linearization of the refinement problem at the current grasp, from exact geometry.
+
+At the current wrist pose and joints:
+
+- every contact candidate gets its nearest object surface point and outward normal
+  (``ObjectGeometry.query``), so dᵢ(x) = nᵢᵀ(pᵢ(x) − sᵢ) is exact at the point and first-order
+  accurate nearby;
+- every collision geom gets the separating planes of its nearest object pieces (coal signed
+  distance, witness point and normal): the plane through the piece's witness point with the
+  normal pointing from the piece to the geom, which all of the geom must stay above;
+- the closest pairs of non-adjacent links get their witness points, fixed in each link;
+- per finger, the pad point (a contact candidate on the fingertip link or its parent) nearest
+  the object gets the touch weight.
+
+``exact_check`` recomputes penetration, self penetration and contact energy with exact
+distances, independently of the linear model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+
+from optigrasp.collision import signed_distance
+from optigrasp.rotations import matrix_to_quat, quat_to_matrix, rotvec_to_matrix
+
+__all__ = ["GraspState", "Linearizer", "ExactCheck"]
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspState:
+    """A grasp as the solver sees it: the prior (t0, R0) and the offsets and joints of x."""
+
+    t0: np.ndarray
+    R0: np.ndarray
+    dt: np.ndarray
+    dw: np.ndarray
+    theta: np.ndarray
+
+    @property
+    def wrist_pos(self) -> np.ndarray:
+        return self.t0 + self.dt
+
+    @property
+    def wrist_rot(self) -> np.ndarray:
+        return self.R0 @ rotvec_to_matrix(self.dw)
+
+    @property
+    def wrist_quat(self) -> np.ndarray:
+        return matrix_to_quat(self.wrist_rot)
+
+
+@dataclasses.dataclass(frozen=True)
+class ExactCheck:
+    """Exact distances at a grasp: penetration and self penetration depth (m, ≥ 0), contact
+    energy (Σ max(0, dᵢ − T), m), distances of the contact candidates (N,) and per-finger pad
+    distances."""
+
+    penetration: float
+    self_penetration: float
+    contact_energy: float
+    contact_distance: np.ndarray
+    pad_distance: np.ndarray
+
+
+def self_collision_pairs(hand) -> list[tuple[int, int]]:
+    """Pairs of hand geoms (indices into hand.geoms) that MuJoCo would collide and that can meet.
+
+    Of MuJoCo's colliding pairs (different, non-parent-child bodies, not excluded, compatible
+    contype/conaffinity), two kinds are left out: pairs on the same finger (joint limits keep a
+    finger from folding into itself) and pairs that already overlap with the hand open — they
+    overlap by design (Allegro's medial boxes and fingertip capsules by 3 mm) and no motion
+    separates them.
+    """
+    m = hand.mjmodel
+    finger_of = {}
+    for f, finger in enumerate(hand.fingers):
+        for b in finger.bodies:
+            finger_of[b] = f
+    open_poses = hand.geom_poses(np.zeros(3), np.array([1.0, 0, 0, 0]), hand.clip_joints(hand.open_posture))
+    excluded = set(int(s) for s in m.exclude_signature)
+    body_id = {i: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name) for i, name in enumerate(hand.body_names)}
+    pairs = []
+    for a in range(len(hand.geoms)):
+        for b in range(a + 1, len(hand.geoms)):
+            ga, gb = hand.geoms[a], hand.geoms[b]
+            ba, bb = body_id[ga.body], body_id[gb.body]
+            if ba == bb or m.body_parentid[ba] == bb or m.body_parentid[bb] == ba:
+                continue
+            if ((min(ba, bb) << 16) + max(ba, bb)) in excluded or ((ba << 16) + bb) in excluded or ((bb << 16) + ba) in excluded:
+                continue
+            ca, cb = m.geom_contype[ga.geom_id], m.geom_conaffinity[ga.geom_id]
+            da, db = m.geom_contype[gb.geom_id], m.geom_conaffinity[gb.geom_id]
+            if not ((ca & db) or (da & cb)):
+                continue
+            if ga.body in finger_of and finger_of.get(ga.body) == finger_of.get(gb.body):
+                continue
+            if signed_distance(ga.shape, open_poses[a], gb.shape, open_poses[b])[0] < 0:
+                continue
+            pairs.append((a, b))
+    return pairs
+
+
+class Linearizer:
+    """Computes the parameter vector of a RefineProblem at a grasp, for one object."""
+
+    def __init__(self, problem, obj):
+        self.problem, self.obj = problem, obj
+        hand = problem.hand
+        self.hand = hand
+        self.config = problem.config
+        self.reach = np.array([float(np.max(np.linalg.norm(g.key_points, axis=1)) + g.radius) for g in hand.geoms])
+        self.pairs = self_collision_pairs(hand)
+        tree = hand.tree
+        cand = hand.contact_candidates
+        self.pad_points = []  # per finger: indices of its contact candidates (on the pad links,
+        for f in hand.fingers:  # or on every link of the finger with touch_links="finger")
+            tips = [b for b in hand.fingertips if b in f.bodies]
+            pad = set(tips) | {int(tree.parent[b]) for b in tips}
+            links = f.bodies if self.config.touch_links == "finger" else list(pad)
+            idx = np.flatnonzero(np.isin(cand.body, list(links)))
+            if len(idx):
+                self.pad_points.append(idx)
+        self.piece_lo = np.array([p.vertices.min(0) for p in obj.pieces])
+        self.piece_hi = np.array([p.vertices.max(0) for p in obj.pieces])
+
+    # ------------------------------------------------------------------ geometry at a grasp
+
+    def _geom_piece_distances(self, poses, cutoff):
+        """For every geom: sorted list of (d, witness on geom, witness on piece, normal geom→piece)."""
+        out = []
+        for gi, (geom, T) in enumerate(zip(self.hand.geoms, poses)):
+            c = T[:3, 3]
+            margin = self.reach[gi] + cutoff
+            near = np.flatnonzero(np.all((c >= self.piece_lo - margin) & (c <= self.piece_hi + margin), axis=1))
+            rows = []
+            for k in near:
+                d, p1, p2, n = signed_distance(geom.shape, T, self.obj.pieces[k].shape, np.eye(4))
+                if d < cutoff:
+                    rows.append((d, p1, p2, n))
+            rows.sort(key=lambda r: r[0])
+            out.append(rows)
+        return out
+
+    def _self_distances(self, poses, cutoff):
+        rows = []
+        for a, b in self.pairs:
+            Ta, Tb = poses[a], poses[b]
+            if np.linalg.norm(Ta[:3, 3] - Tb[:3, 3]) > self.reach[a] + self.reach[b] + cutoff:
+                continue
+            d, p1, p2, n = signed_distance(self.hand.geoms[a].shape, Ta, self.hand.geoms[b].shape, Tb)
+            if d < cutoff:
+                rows.append((d, a, b, p1, p2, n))
+        rows.sort(key=lambda r: r[0])
+        return rows
+
+    def parameters(self, state: GraspState, prior: GraspState) -> np.ndarray:
+        """The parameter vector of the problem linearized at ``state`` (prior: the initial grasp)."""
+        hand, cfg, pr = self.hand, self.config, self.problem
+        q = state.wrist_quat
+        body_T = hand.body_poses(state.wrist_pos, q, state.theta)
+        poses = np.stack([body_T[g.body] @ g.pose_in_body() for g in hand.geoms])
+        c = hand.contact_candidates
+        points = np.einsum("nij,nj->ni", body_T[c.body, :3, :3], c.pos) + body_T[c.body, :3, 3]
+        query = self.obj.query(points)
+        dist = query.distance
+        touch = np.zeros(len(c))
+        for idx in self.pad_points:
+            touch[idx[np.argmin(dist[idx])]] = 1.0
+
+        C, nb = pr.n_pen, hand.tree.n_bodies
+        # rows (priority, body, point in body frame, normal, offset): per (geom, piece) pair the
+        # coal witness point on the geom first — its row is exact to first order — then the
+        # geom's key points (box corners, capsule ends), which guard against rotations
+        rows = []
+        for gi, pairs in enumerate(self._geom_piece_distances(poses, cfg.activation_m)):
+            geom = hand.geoms[gi]
+            Tb = body_T[geom.body]
+            keys_world = pr.key_points[gi] @ Tb[:3, :3].T + Tb[:3, 3]
+            for d, p1, p2, n in pairs:
+                normal = -n  # from the piece to the geom
+                base = float(normal @ p2)
+                rows.append((d - 1.0, geom.body, Tb[:3, :3].T @ (p1 - Tb[:3, 3]), normal, base))
+                offset = base + float(pr.key_radius[gi])
+                values = keys_world @ normal - offset
+                for k in range(len(keys_world)):
+                    rows.append((float(values[k]), geom.body, pr.key_points[gi][k], normal, offset))
+        rows.sort(key=lambda r: r[0])
+        pen_point = np.zeros((C, 3))
+        pen_normal, pen_offset = np.zeros((C, 3)), np.full(C, -1.0)  # an unused slot: 0 ≥ −1 always holds
+        free = {}  # body -> its slot indices not yet used
+        for c, b in enumerate(pr.pen_slot_body):
+            free.setdefault(int(b), []).append(c)
+        for _, body, point, normal, offset in rows:  # most critical rows first, per link
+            slots = free.get(int(body))
+            if slots:
+                c = slots.pop(0)
+                pen_point[c], pen_normal[c], pen_offset[c] = point, normal, offset
+
+        S = pr.n_self
+        values = {
+            "t0": prior.t0, "R0": prior.R0, "theta0": prior.theta,
+            "surface_point": query.nearest, "surface_normal": query.normal, "touch_weight": touch,
+            "pen_point": pen_point, "pen_normal": pen_normal, "pen_offset": pen_offset,
+            "self_body_a": np.zeros((S, nb)), "self_point_a": np.zeros((S, 3)),
+            "self_body_b": np.zeros((S, nb)), "self_point_b": np.zeros((S, 3)),
+            "self_normal": np.zeros((S, 3)), "self_active": np.zeros(S),
+        }
+        if S:
+            for j, (d, a, b, p1, p2, n) in enumerate(self._self_distances(poses, cfg.activation_m)[:S]):
+                ba, bb = hand.geoms[a].body, hand.geoms[b].body
+                values["self_body_a"][j, ba] = 1.0
+                values["self_body_b"][j, bb] = 1.0
+                values["self_point_a"][j] = body_T[ba, :3, :3].T @ (p1 - body_T[ba, :3, 3])
+                values["self_point_b"][j] = body_T[bb, :3, :3].T @ (p2 - body_T[bb, :3, 3])
+                values["self_normal"][j] = n
+                values["self_active"][j] = 1.0
+        return pr.layout.pack(values)
+
+    def exact_check(self, wrist_pos, wrist_quat, joints) -> ExactCheck:
+        """Exact penetration, self penetration and contact energy at a grasp."""
+        hand, cfg = self.hand, self.config
+        poses = hand.geom_poses(wrist_pos, wrist_quat, joints)
+        pen = 0.0
+        for rows in self._geom_piece_distances(poses, cutoff=0.0):
+            if rows:
+                pen = max(pen, -rows[0][0])
+        selfp = 0.0
+        for row in self._self_distances(poses, cutoff=0.0)[:1]:
+            selfp = max(selfp, -row[0])
+        d = self.obj.query(hand.contact_points(wrist_pos, wrist_quat, joints)).distance
+        pads = np.array([d[idx].min() for idx in self.pad_points])
+        return ExactCheck(
+            penetration=pen,
+            self_penetration=selfp,
+            contact_energy=float(np.sum(np.maximum(0.0, d - cfg.contact_threshold_m))),
+            contact_distance=d,
+            pad_distance=pads,
+        )
+
+    def min_distance(self, wrist_pos, wrist_quat, joints) -> float:
+        """Smallest signed distance of any hand geom to the object (m; negative: penetration)."""
+        poses = self.hand.geom_poses(wrist_pos, wrist_quat, joints)
+        best = np.inf
+        for rows in self._geom_piece_distances(poses, cutoff=0.05):
+            if rows:
+                best = min(best, rows[0][0])
+        return best
+
+
+def state_from_grasp(wrist_pos, wrist_quat, joints) -> GraspState:
+    return GraspState(t0=np.asarray(wrist_pos, float), R0=quat_to_matrix(np.asarray(wrist_quat, float)),
+                      dt=np.zeros(3), dw=np.zeros(3), theta=np.asarray(joints, float))

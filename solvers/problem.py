@@ -1,0 +1,294 @@
+"""The refinement NLP of one hand, built once as a parametric CasADi problem.
+
+Decision variables ``x = [δt (3), δω (3), θ (n), s (N), σ (C), σ_self (S)]``: wrist
+translation offset, wrist rotation offset (R = R₀·exp(δω), a rotation vector, smooth at zero),
+joints, one contact-energy slack per contact candidate and one elastic slack per penetration
+and per self-collision slot.
+
+Parameters ``p`` (re-set at every outer iteration, see :mod:`optigrasp.solvers.linearize`):
+the prior grasp (t₀, R₀, θ₀); per contact candidate i its nearest surface point sᵢ and outward
+normal nᵢ and a touch weight wᵢ; per penetration slot c a key point k_c of a collision geom,
+fixed in its link (selected by one-hot body weights), and the separating plane (n_c, b_c) of a
+nearby object piece, offset by the geom's radius (each slot belongs to one link); per
+self-collision slot a pair of witness
+points fixed in two links with their normal and an activity flag. Slots are filled with the
+most critical rows at every linearization (the problem has a fixed size; unused slots are
+trivially satisfied), which keeps IPOPT's KKT system small.
+
+    minimise   λ_CE Σᵢ sᵢ + λ_touch Σᵢ wᵢ ((dᵢ − gap)/σ_d)² + λ_D (‖δt‖²/σ_t² + ‖δω‖²/σ_ω² + ‖θ−θ₀‖²/σ_θ²) + λ_σ (Σ σ + Σ σ_self)
+    subject to sᵢ ≥ dᵢ(x) − T,  sᵢ ≥ 0                           (contact energy, exact slack form)
+               n_cᵀ k_c(x) − b_c + σ_c ≥ −ε + margin               (penetration slots)
+               a_j (n_jᵀ(p_bj(x) − p_aj(x)) + ε_self) + (1 − a_j) + σ_self,j ≥ 0   (self collision)
+               θ_f − ratio θ_l = 0                                (coupled joints)
+               θ within limits, σ ≥ 0, and a trust region on (δt, δω, θ)
+
+with dᵢ(x) = nᵢᵀ(pᵢ(x) − sᵢ) the linearized distance of contact candidate i to the surface.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import casadi as ca
+import numpy as np
+
+from optigrasp.contacts import farthest_point_sampling
+from optigrasp.errors import InvalidConfig
+from optigrasp.kinematics.casadi_fk import body_transforms, rotvec_matrix
+
+from optigrasp.solvers.config import RefineConfig
+
+__all__ = ["RefineProblem", "ParameterLayout"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ParameterLayout:
+    """Where each parameter block lives in the flat parameter vector (slices and shapes)."""
+
+    blocks: dict
+
+    def pack(self, values: dict) -> np.ndarray:
+        p = np.zeros(self.size)
+        for name, (sl, shape) in self.blocks.items():
+            p[sl] = np.asarray(values[name], dtype=float).reshape(-1)
+        return p
+
+    def unpack(self, p: np.ndarray) -> dict:
+        return {name: np.asarray(p[sl]).reshape(shape) for name, (sl, shape) in self.blocks.items()}
+
+    @property
+    def size(self) -> int:
+        return max(sl.stop for sl, _ in self.blocks.values())
+
+
+def _layout(spec: list[tuple[str, tuple[int, ...]]]) -> ParameterLayout:
+    blocks, start = {}, 0
+    for name, shape in spec:
+        size = int(np.prod(shape))
+        blocks[name] = (slice(start, start + size), shape)
+        start += size
+    return ParameterLayout(blocks)
+
+
+class RefineProblem:
+    """The symbolic problem and its IPOPT solver for one hand (independent of the object)."""
+
+    def __init__(self, hand, config: RefineConfig | None = None):
+        self.hand = hand
+        self.config = cfg = config or RefineConfig()
+        tree = hand.tree
+        n, nb = hand.n_joints, tree.n_bodies
+        cand = hand.contact_candidates
+        # penetration slots belong to bodies: ``penetration_slots_per_body`` for every body with
+        # collision geoms, so each row depends on one kinematic chain (sparse derivatives)
+        geom_bodies = sorted({g.body for g in hand.geoms})
+        self.pen_slot_body = np.repeat(geom_bodies, cfg.penetration_slots_per_body)
+        N, G, C, S = len(cand), len(hand.geoms), len(self.pen_slot_body), cfg.self_slots
+        if N == 0:
+            raise InvalidConfig(f"hand {hand.name!r} has no contact candidate points")
+        self.n_joints, self.n_contacts, self.n_geoms, self.n_pen, self.n_self = n, N, G, C, S
+
+        # key points of every geom, in its body frame (a subsample of the hull for mesh geoms)
+        self.key_points, self.key_radius = [], np.array([g.radius for g in hand.geoms])
+        for g in hand.geoms:
+            keys = g.key_points
+            if len(keys) > cfg.max_key_points:
+                keys = keys[farthest_point_sampling(keys, cfg.max_key_points)]
+            self.key_points.append(keys @ g.rot.T + g.pos)
+
+        self.layout = _layout(
+            [
+                ("t0", (3,)), ("R0", (3, 3)), ("theta0", (n,)),
+                ("surface_point", (N, 3)), ("surface_normal", (N, 3)), ("touch_weight", (N,)),
+                ("pen_point", (C, 3)), ("pen_normal", (C, 3)), ("pen_offset", (C,)),
+                ("self_body_a", (S, nb)), ("self_point_a", (S, 3)), ("self_body_b", (S, nb)), ("self_point_b", (S, 3)),
+                ("self_normal", (S, 3)), ("self_active", (S,)),
+            ]
+        )
+        self.nx = 6 + n + N + C + S
+        x = ca.SX.sym("x", self.nx)
+        p = ca.SX.sym("p", self.layout.size)
+        P = {name: p[sl] for name, (sl, _) in self.layout.blocks.items()}
+        dt, dw, th = x[0:3], x[3:6], x[6 : 6 + n]
+        s_ce, sig = x[6 + n : 6 + n + N], x[6 + n + N : 6 + n + N + C]
+        sig_self = x[6 + n + N + C :]
+        R0 = ca.reshape(P["R0"], 3, 3).T  # the layout stores R0 row-major
+        R = R0 @ rotvec_matrix(dw)
+        t = P["t0"] + dt
+        bodies = body_transforms(tree, R, t, th)
+
+        def world(b, local):
+            Rb, tb = bodies[b]
+            return tb + Rb @ local
+
+        # contact candidates and their linearized distances
+        sp = ca.reshape(P["surface_point"], 3, N).T
+        sn = ca.reshape(P["surface_normal"], 3, N).T
+        d = []
+        for i in range(N):
+            pi = world(int(cand.body[i]), ca.DM(cand.pos[i]))
+            d.append(ca.dot(sn[i, :].T, pi - sp[i, :].T))
+        d = ca.vertcat(*d)
+        self._d = d
+
+        # objective terms
+        theta0 = P["theta0"]
+        energy = ca.sum1(s_ce)
+        touch = ca.sum1(P["touch_weight"] * ((d - cfg.touch_gap_m) / cfg.touch_scale_m) ** 2)
+        proximity = (
+            ca.sumsqr(dt) / cfg.proximity_scale_m**2
+            + ca.sumsqr(dw) / cfg.proximity_scale_rad**2
+            + ca.sumsqr(th - theta0) / cfg.proximity_scale_rad**2
+        )
+        slack = ca.sum1(sig) + ca.sum1(sig_self)
+        f = cfg.lambda_ce * energy + cfg.lambda_touch * touch + cfg.lambda_d * proximity + cfg.lambda_slack * slack
+
+        # constraints: contact-energy slacks, penetration planes, self collision, couplings
+        g_ce = s_ce - d  # >= -T
+        # penetration slots: a key point fixed in the slot's link, above a plane
+        lpen = ca.reshape(P["pen_point"], 3, C).T
+        npen = ca.reshape(P["pen_normal"], 3, C).T
+        g_pen = []
+        for c in range(C):
+            v = world(int(self.pen_slot_body[c]), lpen[c, :].T)
+            g_pen.append(ca.dot(npen[c, :].T, v) - P["pen_offset"][c] + sig[c])
+        g_self = []
+        wa = ca.reshape(P["self_body_a"], nb, S).T
+        wb = ca.reshape(P["self_body_b"], nb, S).T
+        la = ca.reshape(P["self_point_a"], 3, S).T
+        lb = ca.reshape(P["self_point_b"], 3, S).T
+        nrm = ca.reshape(P["self_normal"], 3, S).T
+        for j in range(S):
+            pa = sum(wa[j, b] * (bodies[b][1] + bodies[b][0] @ la[j, :].T) for b in range(nb))
+            pb_ = sum(wb[j, b] * (bodies[b][1] + bodies[b][0] @ lb[j, :].T) for b in range(nb))
+            # an inactive slot reads 1 ≥ 0: a constant row exactly at its bound stalls IPOPT
+            act = P["self_active"][j]
+            g_self.append(act * (ca.dot(nrm[j, :].T, pb_ - pa) + cfg.self_epsilon_m) + (1 - act) + sig_self[j])
+        g_couple = [th[c.follower] - c.ratio * th[c.leader] for c in hand.couplings]
+
+        self.rows = {}
+        parts, lbg, ubg = [], [], []
+        for name, rows, lo, hi in (
+            ("contact_energy", [g_ce], -cfg.contact_threshold_m, np.inf),
+            ("penetration", g_pen, -cfg.epsilon_m + cfg.solver_margin_m, np.inf),
+            ("self_collision", g_self, 0.0, np.inf),
+            ("coupling", g_couple, 0.0, 0.0),
+        ):
+            expr = ca.vertcat(*rows) if rows else ca.SX(0, 1)
+            start = sum(int(e.numel()) for e in parts)
+            self.rows[name] = slice(start, start + int(expr.numel()))
+            parts.append(expr)
+            lbg.append(np.full(int(expr.numel()), lo))
+            ubg.append(np.full(int(expr.numel()), hi))
+        g = ca.vertcat(*parts)
+        self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
+        self.ng = int(g.numel())
+
+        # term functions, for inspection and derivative tests
+        self.x_sym, self.p_sym = x, p
+        self.terms = {
+            "contact_energy": ca.Function("contact_energy", [x, p], [energy]),
+            "contact_distance": ca.Function("contact_distance", [x, p], [d]),
+            "touch": ca.Function("touch", [x, p], [touch]),
+            "proximity": ca.Function("proximity", [x, p], [proximity]),
+            "slack": ca.Function("slack", [x, p], [slack]),
+            "objective": ca.Function("objective", [x, p], [f]),
+            "constraints": ca.Function("constraints", [x, p], [g]),
+        }
+        self.jacobians = {
+            name: ca.Function(f"{name}_jacobian", [x, p], [ca.jacobian(fn(x, p), x)]) for name, fn in self.terms.items()
+        }
+        # IPOPT works on scaled variables of magnitude ~1: δt in cm, δω in 0.1 rad, θ in rad,
+        # contact slacks in cm, elastic slacks in mm (unscaled, its bound push alone would put
+        # 1e-2 m into every elastic slack and dominate the objective)
+        self.x_scale = np.concatenate([np.full(3, 0.01), np.full(3, 0.1), np.ones(n), np.full(N, 0.01), np.full(C + S, 0.001)])
+        xs = ca.SX.sym("xs", self.nx)
+        x_phys = ca.DM(self.x_scale) * xs
+        f_s = self.terms["objective"](x_phys, p)
+        g_s = self.terms["constraints"](x_phys, p)
+        opts = {
+            "print_time": False,
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "ipopt.tol": cfg.ipopt_tol,
+            "ipopt.constr_viol_tol": cfg.ipopt_constr_viol_tol,
+            "ipopt.max_iter": cfg.ipopt_max_iter,
+            "ipopt.mumps_scaling": 0,
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.mu_init": 1e-1,
+        }
+        self.solver = ca.nlpsol("refine", "ipopt", {"x": xs, "p": p, "f": f_s, "g": g_s}, opts)
+
+    # ------------------------------------------------------------------ helpers
+
+    def unpack_x(self, x: np.ndarray) -> dict:
+        n, N = self.n_joints, self.n_contacts
+        x = np.asarray(x, dtype=float).reshape(-1)
+        return {
+            "dt": x[0:3], "dw": x[3:6], "theta": x[6 : 6 + n],
+            "contact_slack": x[6 + n : 6 + n + N], "penetration_slack": x[6 + n + N : 6 + n + N + self.n_pen],
+            "self_slack": x[6 + n + N + self.n_pen :],
+        }
+
+    def feasible_slacks(self, x: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """``x`` with every slack set just large enough for its rows to hold (a feasible start)."""
+        n, N, C = self.n_joints, self.n_contacts, self.n_pen
+        x = np.array(x, dtype=float)
+        x[6 + n :] = 0.0
+        g = np.array(self.terms["constraints"](x, p)).ravel()
+        short = np.maximum(0.0, self.lbg - g)
+        ce, pen, slf = self.rows["contact_energy"], self.rows["penetration"], self.rows["self_collision"]
+        x[6 + n : 6 + n + N] = short[ce] + 1e-4
+        x[6 + n + N : 6 + n + N + C] = short[pen] + 1e-5
+        x[6 + n + N + C :] = short[slf] + 1e-5
+        return x
+
+    def x_bounds(self, x_center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Box bounds: joint limits, slacks ≥ 0, and the trust region around ``x_center``."""
+        cfg, hand = self.config, self.hand
+        n = self.n_joints
+        c = self.unpack_x(x_center)
+        lo = np.full(self.nx, 0.0)
+        hi = np.full(self.nx, np.inf)
+        lo[0:3], hi[0:3] = c["dt"] - cfg.trust_translation_m, c["dt"] + cfg.trust_translation_m
+        lo[3:6], hi[3:6] = c["dw"] - cfg.trust_rotation_rad, c["dw"] + cfg.trust_rotation_rad
+        lo[6 : 6 + n] = np.maximum(hand.joint_lower, c["theta"] - cfg.trust_joint_rad)
+        hi[6 : 6 + n] = np.minimum(hand.joint_upper, c["theta"] + cfg.trust_joint_rad)
+        return lo, hi
+
+    def solve(self, x0, p, lbx, ubx, lam_x0=None, lam_g0=None) -> dict:
+        """One IPOPT solve (x, bounds and multipliers in physical units); returns x, multipliers,
+        objective, constraint values and IPOPT's stats."""
+        sc = self.x_scale
+        args = dict(x0=np.asarray(x0) / sc, p=p, lbx=np.asarray(lbx) / sc, ubx=np.asarray(ubx) / sc, lbg=self.lbg, ubg=self.ubg)
+        if lam_x0 is not None:
+            args["lam_x0"], args["lam_g0"] = np.asarray(lam_x0) * sc, lam_g0
+        out = self.solver(**args)
+        stats = self.solver.stats()
+        return {
+            "x": np.array(out["x"]).ravel() * sc,
+            "lam_x": np.array(out["lam_x"]).ravel() / sc,
+            "lam_g": np.array(out["lam_g"]).ravel(),
+            "f": float(out["f"]),
+            "g": np.array(out["g"]).ravel(),
+            "return_status": stats.get("return_status", "unknown"),
+            "success": bool(stats.get("success", False)),
+            "iterations": int(stats.get("iter_count", 0)),
+        }
+
+    def save_instance(self, path, x0, p, lbx, ubx) -> None:
+        """Save one solve's inputs (npz, no pickle) so that a failing solve can be reproduced."""
+        from optigrasp.grasps import atomic_write_npz
+
+        atomic_write_npz(path, {"x0": np.asarray(x0), "p": np.asarray(p), "lbx": np.asarray(lbx), "ubx": np.asarray(ubx),
+                                "hand": np.array(self.hand.name), "config": np.array(json.dumps(self.config.to_dict()))})
+
+    @staticmethod
+    def load_instance(path) -> dict:
+        """The inputs saved by :meth:`save_instance` (hand name, config, x0, p, bounds)."""
+        with np.load(path, allow_pickle=False) as data:
+            out = {k: data[k] for k in data.files}
+        out["hand"] = str(out["hand"])
+        out["config"] = RefineConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(str(out["config"])).items()})
+        return out

@@ -1,0 +1,257 @@
+"""Refinement of coarse grasps by the explicit NLP (see ``optigrasp.solvers.problem``).
+
+For each grasp: linearize at the current grasp, solve with IPOPT (warm-started, trust region),
+repeat until the step is below ``step_tolerance`` or ``max_outer`` linearizations; then check the
+result with exact distances, not the linear model, and compute a pregrasp that is itself free of
+the object and the squeeze posture.
+
+Status of a refined grasp:
+``ok`` — IPOPT converged (or reached its acceptable level) and the exact penetration is within
+``epsilon_m``; ``penetration`` — the exact check found the hand deeper than ``epsilon_m``;
+``solver_failed`` — IPOPT's last solve failed (its return status is kept in ``ipopt_status``)
+and the exact check did not pass.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import multiprocessing
+import time
+
+import numpy as np
+
+from optigrasp.grasps import GraspSet
+from optigrasp.provenance import provenance
+
+from optigrasp.solvers.config import RefineConfig
+from optigrasp.solvers.linearize import ExactCheck, GraspState, Linearizer, state_from_grasp
+from optigrasp.solvers.problem import RefineProblem
+
+__all__ = ["RefineResult", "Refiner", "refine", "STATUSES", "IPOPT_OK"]
+
+STATUSES = ("ok", "penetration", "solver_failed")
+IPOPT_OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Search_Direction_Becomes_Too_Small")
+# pregrasp candidates tried in order: (joint opening toward the open posture, rad; wrist back-off, m)
+PREGRASP_TRIES = ((None, None), (0.3, 0.04), (0.5, 0.04), (0.5, 0.06), (0.8, 0.08), (1.2, 0.10))
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineResult:
+    """Refined grasps and what the refinement did to each (arrays of length K).
+
+    ``grasps`` is a GraspSet whose ``status`` is this result's ``status``; penetration values are
+    exact (coal) depths in m; ``contact_energy`` in m; ``ipopt_status`` IPOPT's last
+    ``return_status``; ``seconds`` the wall time per grasp.
+    """
+
+    grasps: GraspSet
+    status: np.ndarray
+    penetration_before: np.ndarray
+    penetration: np.ndarray
+    pregrasp_penetration: np.ndarray
+    self_penetration: np.ndarray
+    contact_energy_before: np.ndarray
+    contact_energy: np.ndarray
+    outer_iterations: np.ndarray
+    inner_iterations: np.ndarray
+    ipopt_status: np.ndarray
+    seconds: np.ndarray
+    config: RefineConfig
+
+    def __len__(self) -> int:
+        return len(self.status)
+
+    def summary(self) -> dict:
+        ok = self.status == "ok"
+        return {
+            "n_grasps": len(self),
+            "ok_rate": float(ok.mean()) if len(self) else 0.0,
+            "seconds_median": float(np.median(self.seconds)) if len(self) else 0.0,
+            "seconds_p90": float(np.percentile(self.seconds, 90)) if len(self) else 0.0,
+            "penetration_mm_max": 1e3 * float(self.penetration.max()) if len(self) else 0.0,
+            "outer_iterations_mean": float(self.outer_iterations.mean()) if len(self) else 0.0,
+            "inner_iterations_mean": float(self.inner_iterations.mean()) if len(self) else 0.0,
+        }
+
+
+class Refiner:
+    """Refines grasps of one hand on one object; the problem is built once per hand."""
+
+    def __init__(self, hand, obj, config: RefineConfig | None = None, problem: RefineProblem | None = None):
+        self.hand, self.obj = hand, obj
+        self.config = config or RefineConfig()
+        self.problem = problem if problem is not None else _problem(hand, self.config)
+        self.linearizer = Linearizer(self.problem, obj)
+
+    def _x(self, state: GraspState) -> np.ndarray:
+        pr = self.problem
+        x = np.zeros(pr.nx)
+        x[0:3], x[3:6], x[6 : 6 + pr.n_joints] = state.dt, state.dw, state.theta
+        return x
+
+    def refine_one(self, wrist_pos, wrist_quat, joints) -> dict:
+        """Refine one grasp; returns the refined grasp and the bookkeeping of the solve."""
+        t_start = time.perf_counter()
+        hand, cfg, pr, lin = self.hand, self.config, self.problem, self.linearizer
+        theta0 = hand.clip_joints(joints)
+        prior = state_from_grasp(wrist_pos, wrist_quat, theta0)
+        before = lin.exact_check(prior.wrist_pos, prior.wrist_quat, theta0)
+        state = prior
+        x = self._x(state)
+        lam_x = lam_g = None
+        outer = inner = 0
+        ipopt_status = "not_run"
+        solved_ok = False
+        for outer in range(1, cfg.max_outer + 1):
+            p = lin.parameters(state, prior)
+            lbx, ubx = pr.x_bounds(x)
+            x_start = pr.feasible_slacks(np.clip(x, lbx, ubx), p)
+            sol = pr.solve(x_start, p, lbx, ubx, lam_x, lam_g)
+            inner += sol["iterations"]
+            ipopt_status = sol["return_status"]
+            solved_ok = ipopt_status in IPOPT_OK
+            x_new = sol["x"]
+            step = np.max(np.abs(x_new[: 6 + pr.n_joints] - x[: 6 + pr.n_joints]))
+            x, lam_x, lam_g = x_new, sol["lam_x"], sol["lam_g"]
+            u = pr.unpack_x(x)
+            state = GraspState(prior.t0, prior.R0, u["dt"], u["dw"], hand.clip_joints(u["theta"]))
+            if step < cfg.step_tolerance:
+                break
+        t, q, th = state.wrist_pos, state.wrist_quat, state.theta
+        after = lin.exact_check(t, q, th)
+        if after.penetration <= cfg.epsilon_m and (solved_ok or after.contact_energy <= before.contact_energy):
+            status = "ok"
+        elif after.penetration > cfg.epsilon_m:
+            status = "penetration"
+        else:
+            status = "solver_failed"
+        pre, pre_pen = self.pregrasp(t, q, th)
+        return {
+            "wrist_pos": t, "wrist_quat": q, "joints": th,
+            "pregrasp": pre, "squeeze_joints": hand.squeeze_joints(th),
+            "status": status, "before": before, "after": after, "pregrasp_penetration": pre_pen,
+            "outer_iterations": outer, "inner_iterations": inner, "ipopt_status": ipopt_status,
+            "seconds": time.perf_counter() - t_start,
+        }
+
+    def pregrasp(self, t, q, th):
+        """The first pregrasp candidate free of the object (else the least penetrating).
+
+        Candidates open the closing joints toward the open posture and back the wrist off along
+        −palm normal, by increasing amounts, starting with the hand's own rule.
+        """
+        hand, lin = self.hand, self.linearizer
+        n = hand.palm_normal_world(t, q, th)
+        best = None
+        for opening, backoff in PREGRASP_TRIES:
+            if opening is None:
+                cand = hand.pregrasp(t, q, th)
+            else:
+                step = np.clip(hand.open_posture - th, -opening, opening)
+                cand = (t - backoff * n, q.copy(), hand.clip_joints(th + np.where(hand.closing != 0, step, 0.0)))
+            d = lin.min_distance(*cand)
+            pen = max(0.0, -d)
+            if best is None or pen < best[1]:
+                best = (cand, pen)
+            if d >= 0:
+                break
+        return best
+
+    def __call__(self, grasps: GraspSet, progress: bool = False) -> RefineResult:
+        rows = []
+        it = range(len(grasps))
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, desc="refining", unit="grasp")
+        for i in it:
+            rows.append(self.refine_one(grasps.wrist_pos[i], grasps.wrist_quat[i], grasps.joints[i]))
+        return _result(self.hand, rows, self.config, grasps.meta)
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_problem(hand_name: str, xml_path: str, config: RefineConfig) -> RefineProblem:
+    from optigrasp.hands import load_hand
+
+    return RefineProblem(load_hand(hand_name), config)
+
+
+def _problem(hand, config: RefineConfig) -> RefineProblem:
+    return _cached_problem(hand.name, str(hand.xml_path), config)
+
+
+def _result(hand, rows: list[dict], config: RefineConfig, meta: dict | None = None) -> RefineResult:
+    k = len(rows)
+    status = np.array([r["status"] for r in rows], dtype=str) if k else np.zeros(0, dtype=str)
+    grasps = GraspSet(
+        hand=hand.name,
+        joint_names=hand.joint_names,
+        wrist_pos=np.array([r["wrist_pos"] for r in rows]).reshape(k, 3),
+        wrist_quat=np.array([r["wrist_quat"] for r in rows]).reshape(k, 4),
+        joints=np.array([r["joints"] for r in rows]).reshape(k, hand.n_joints),
+        pregrasp_wrist_pos=np.array([r["pregrasp"][0] for r in rows]).reshape(k, 3),
+        pregrasp_wrist_quat=np.array([r["pregrasp"][1] for r in rows]).reshape(k, 4),
+        pregrasp_joints=np.array([r["pregrasp"][2] for r in rows]).reshape(k, hand.n_joints),
+        squeeze_joints=np.array([r["squeeze_joints"] for r in rows]).reshape(k, hand.n_joints),
+        score=np.array([-r["after"].contact_energy for r in rows]),
+        status=status,
+        meta={**dict(meta or {}), "refinement": {"config": config.to_dict(), "provenance": provenance()}},
+    )
+
+    def arr(fn, dtype=float):
+        return np.array([fn(r) for r in rows], dtype=dtype)
+
+    return RefineResult(
+        grasps=grasps,
+        status=status,
+        penetration_before=arr(lambda r: r["before"].penetration),
+        penetration=arr(lambda r: r["after"].penetration),
+        pregrasp_penetration=arr(lambda r: r["pregrasp_penetration"]),
+        self_penetration=arr(lambda r: r["after"].self_penetration),
+        contact_energy_before=arr(lambda r: r["before"].contact_energy),
+        contact_energy=arr(lambda r: r["after"].contact_energy),
+        outer_iterations=arr(lambda r: r["outer_iterations"], int),
+        inner_iterations=arr(lambda r: r["inner_iterations"], int),
+        ipopt_status=arr(lambda r: r["ipopt_status"], str) if k else np.zeros(0, dtype=str),
+        seconds=arr(lambda r: r["seconds"]),
+        config=config,
+    )
+
+
+_WORKER: dict = {}
+
+
+def _worker_run(indices):
+    st = _WORKER
+    if "refiner" not in st:
+        st["refiner"] = Refiner(st["hand"], st["obj"], st["config"])
+    g = st["grasps"]
+    return [st["refiner"].refine_one(g.wrist_pos[i], g.wrist_quat[i], g.joints[i]) for i in indices]
+
+
+def refine(hand, obj, grasps: GraspSet, config: RefineConfig | None = None, workers: int = 1, progress: bool = False) -> RefineResult:
+    """Refine ``grasps`` of ``hand`` on ``obj`` (an ObjectGeometry; grasps in its frame).
+
+    With ``workers`` > 1 the grasps are spread over processes (fork); each grasp's refinement
+    depends only on that grasp, so the result does not depend on the number of workers.
+    """
+    config = config or RefineConfig()
+    from optigrasp.evaluation.judge import _check  # same hand/joint check as the judge
+
+    _check(hand, grasps)
+    if workers <= 1 or len(grasps) <= 1:
+        return Refiner(hand, obj, config)(grasps, progress=progress)
+    k = len(grasps)
+    chunks = [list(range(a, min(a + 4, k))) for a in range(0, k, 4)]
+    _WORKER.clear()
+    _WORKER.update(hand=hand, obj=obj, config=config, grasps=grasps)
+    rows: list = [None] * k
+    try:
+        with multiprocessing.get_context("fork").Pool(workers) as pool:
+            for chunk, out in zip(chunks, pool.imap(_worker_run, chunks)):
+                for i, row in zip(chunk, out):
+                    rows[i] = row
+    finally:
+        _WORKER.clear()
+    return _result(hand, rows, config, grasps.meta)

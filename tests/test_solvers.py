@@ -1,0 +1,215 @@
+"""The refinement NLP: every term and constraint against finite differences, the linearization
+against exact distances, and the behaviours users rely on."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from optigrasp import GraspSet
+from optigrasp.errors import InvalidConfig
+from optigrasp.geometry import ObjectGeometry
+from optigrasp.rotations import quat_to_matrix, rotvec_to_matrix, matrix_to_quat
+from optigrasp.solvers.config import RefineConfig
+from optigrasp.solvers.linearize import GraspState, state_from_grasp
+from optigrasp.solvers.problem import RefineProblem
+from optigrasp.solvers.refine import Refiner, refine
+
+
+@pytest.fixture(scope="module")
+def box():
+    return ObjectGeometry.from_mesh(trimesh.creation.box([0.06, 0.06, 0.06]), name="box6")
+
+
+@pytest.fixture(scope="module")
+def allegro_problem():
+    from optigrasp.hands import load_hand
+
+    return RefineProblem(load_hand("allegro"))
+
+
+def palm_facing(hand, obj_half: float, gap: float, joints=None):
+    """Wrist pose with the palm facing the box face x = +obj_half from ``gap`` m (negative: inside)."""
+    q = matrix_to_quat(rotvec_to_matrix(np.array([0.0, -np.pi / 2, 0.0])))  # palm normal (+z) → −x
+    th = hand.clip_joints(hand.open_posture + 0.4 * hand.closing) if joints is None else joints
+    t = np.zeros(3)
+    pts = hand.contact_points(t, q, th)
+    palm = hand.contact_candidates.body == hand.palm_body
+    n = hand.palm_normal_world(t, q, th)
+    assert n @ np.array([-1.0, 0, 0]) > 0.99
+    t = t + np.array([obj_half + gap - pts[palm, 0].min(), -pts[palm, 1].mean(), -pts[palm, 2].mean()])
+    return t, q, th
+
+
+def central_difference(f, x, h=1e-6):
+    cols = []
+    for i in range(len(x)):
+        e = np.zeros_like(x)
+        e[i] = h
+        cols.append((np.asarray(f(x + e)).ravel() - np.asarray(f(x - e)).ravel()) / (2 * h))
+    return np.stack(cols, axis=1)
+
+
+@pytest.fixture(scope="module")
+def linearized(allegro_problem, box):
+    """A parameter vector at a grasp 3 mm inside the box, and a nearby x."""
+    hand = allegro_problem.hand
+    ref = Refiner(hand, box, problem=allegro_problem)
+    t, q, th = palm_facing(hand, 0.03, -0.003)
+    state = state_from_grasp(t, q, th)
+    p = ref.linearizer.parameters(state, state)
+    rng = np.random.default_rng(0)
+    x = ref._x(state)
+    x[:6] += rng.normal(scale=0.01, size=6)
+    x[6 : 6 + hand.n_joints] += rng.normal(scale=0.05, size=hand.n_joints)
+    x[6 + hand.n_joints :] = rng.uniform(0, 0.01, size=len(x) - 6 - hand.n_joints)
+    return ref, state, p, x
+
+
+@pytest.mark.parametrize("term", ["contact_energy", "contact_distance", "touch", "proximity", "slack", "objective", "constraints"])
+def test_term_jacobians_match_finite_differences(allegro_problem, linearized, term):
+    _, _, p, x = linearized
+    fn, jac = allegro_problem.terms[term], allegro_problem.jacobians[term]
+    J = np.array(jac(x, p))
+    J_fd = central_difference(lambda v: np.array(fn(v, p)), x)
+    scale = max(1.0, np.abs(J).max())
+    np.testing.assert_allclose(J, J_fd, atol=1e-5 * scale, rtol=1e-5)
+
+
+def test_contact_energy_is_the_exact_hinge_at_the_optimal_slacks(allegro_problem, linearized):
+    pr = allegro_problem
+    ref, state, p, x = linearized
+    d = np.array(pr.terms["contact_distance"](x, p)).ravel()
+    x = x.copy()
+    n = pr.n_joints
+    x[6 + n : 6 + n + pr.n_contacts] = np.maximum(0.0, d - pr.config.contact_threshold_m)  # the smallest feasible slacks
+    assert float(pr.terms["contact_energy"](x, p)) == pytest.approx(np.sum(np.maximum(0.0, d - 0.02)))
+
+
+def test_linearized_penetration_is_exact_at_the_point_and_first_order_nearby(allegro_problem, linearized, box):
+    pr = allegro_problem
+    ref, state, p, _ = linearized
+    hand = pr.hand
+    x0 = ref._x(state)
+    pen = pr.rows["penetration"]
+
+    # the row of the deepest pair's witness point (its plane value at x0 is the distance)
+    g0 = np.array(pr.terms["constraints"](x0, p)).ravel()[pen]
+    witness = int(np.argmin(g0))
+
+    def model_min(x):
+        return np.array(pr.terms["constraints"](x, p)).ravel()[pen][witness]  # slacks are zero in the probes
+
+    def exact_min(x):
+        u = pr.unpack_x(x)
+        s = GraspState(state.t0, state.R0, u["dt"], u["dw"], u["theta"])
+        return ref.linearizer.min_distance(s.wrist_pos, s.wrist_quat, s.theta)
+
+    assert exact_min(x0) < 0  # the palm is inside
+    assert model_min(x0) == pytest.approx(exact_min(x0), abs=1e-7)
+    assert g0.min() == pytest.approx(exact_min(x0), abs=1e-7)  # no key point reads deeper at x0
+    rng = np.random.default_rng(1)
+    direction = np.zeros(pr.nx)
+    direction[:6 + hand.n_joints] = rng.normal(size=6 + hand.n_joints) * np.r_[np.full(3, 0.01), np.full(3, 0.1), np.full(hand.n_joints, 0.1)]
+    errors = [abs(model_min(x0 + h * direction) - exact_min(x0 + h * direction)) for h in (0.02, 0.01, 0.005)]
+    # second-order error: halving the step divides it by ~4
+    assert errors[2] < 1e-4 and errors[1] < errors[0] * 0.5 and errors[2] < errors[1] * 0.5
+
+
+def test_hand_5mm_inside_a_box_ends_within_epsilon(allegro_problem, box):
+    hand = allegro_problem.hand
+    t, q, th = palm_facing(hand, 0.03, -0.005)
+    res = Refiner(hand, box, problem=allegro_problem).refine_one(t, q, th)
+    assert res["before"].penetration > 0.004
+    assert res["after"].penetration <= allegro_problem.config.epsilon_m
+    assert res["status"] == "ok"
+
+
+def test_feasible_grasp_in_contact_stays_close(allegro_problem):
+    """A wrap of a cylinder (DexGraspBench accepts it) that is free of penetration and in contact."""
+    import pathlib
+
+    cases = pathlib.Path(__file__).resolve().parents[2] / "shared" / "judge-cases"
+    g = GraspSet.load(cases / "allegro_cyl.npz")
+    obj = ObjectGeometry.from_mesh(cases / "cyl6x12.obj")
+    hand = allegro_problem.hand
+    ref = Refiner(hand, obj, problem=allegro_problem)
+    before = ref.linearizer.exact_check(g.wrist_pos[2], g.wrist_quat[2], g.joints[2])
+    assert before.penetration < 1e-4 and before.contact_distance.min() < 0.002
+    res = ref.refine_one(g.wrist_pos[2], g.wrist_quat[2], g.joints[2])
+    assert res["status"] == "ok"
+    assert np.linalg.norm(res["wrist_pos"] - g.wrist_pos[2]) < 0.01
+    assert np.max(np.abs(res["joints"] - g.joints[2])) < 0.2
+
+
+def test_hand_a_few_centimetres_away_is_pulled_into_the_band(allegro_problem, box):
+    hand = allegro_problem.hand
+    t, q, th = palm_facing(hand, 0.03, 0.04)
+    res = Refiner(hand, box, problem=allegro_problem).refine_one(t, q, th)
+    before, after = res["before"], res["after"]
+    palm = hand.contact_candidates.body == hand.palm_body
+    assert before.contact_distance[palm].min() > 0.035
+    assert after.contact_distance[palm].min() < 0.02  # within the 2 cm band
+    assert after.contact_energy < before.contact_energy
+    assert after.penetration <= allegro_problem.config.epsilon_m
+
+
+def test_joint_limits_and_couplings_hold():
+    from optigrasp.hands import load_hand
+
+    hand = load_hand("shadow")
+    obj = ObjectGeometry.from_mesh(trimesh.creation.box([0.06, 0.06, 0.06]))
+    rng = np.random.default_rng(2)
+    th = hand.clip_joints(rng.uniform(hand.joint_lower, hand.joint_upper))
+    q = matrix_to_quat(rotvec_to_matrix(np.array([0.0, 0.0, 0.0])))
+    t = np.array([-0.3, 0.0, 0.05])
+    res = Refiner(hand, obj).refine_one(t, q, th)
+    j = res["joints"]
+    assert np.all(j >= hand.joint_lower - 1e-9) and np.all(j <= hand.joint_upper + 1e-9)
+    for c in hand.couplings:
+        assert j[c.follower] == pytest.approx(c.ratio * j[c.leader], abs=1e-6)
+
+
+def test_infeasible_start_ends_with_a_failure_status(allegro_problem):
+    hand = allegro_problem.hand
+    big = ObjectGeometry.from_mesh(trimesh.creation.box([0.3, 0.3, 0.3]))
+    t, q, th = palm_facing(hand, 0.15, -0.10)  # the whole hand 10 cm deep inside
+    res = Refiner(hand, big, problem=allegro_problem).refine_one(t, q, th)
+    assert res["status"] != "ok"
+    assert res["after"].penetration > allegro_problem.config.epsilon_m
+
+
+def test_same_input_same_output(allegro_problem, box):
+    hand = allegro_problem.hand
+    t, q, th = palm_facing(hand, 0.03, -0.002)
+    g = GraspSet.from_grasps(hand, t, q, th)
+    a = refine(hand, box, GraspSet.concatenate([g, g]))
+    b = refine(hand, box, GraspSet.concatenate([g, g]), workers=2)
+    np.testing.assert_array_equal(a.grasps.wrist_pos, b.grasps.wrist_pos)
+    np.testing.assert_array_equal(a.grasps.joints, b.grasps.joints)
+    np.testing.assert_array_equal(a.grasps.joints[0], a.grasps.joints[1])
+    assert list(a.status) == list(b.status)
+    assert a.grasps.status.tolist() == a.status.tolist()
+    assert np.all(a.pregrasp_penetration == 0.0)
+
+
+def test_a_solve_can_be_saved_and_reproduced(allegro_problem, linearized, tmp_path):
+    pr = allegro_problem
+    ref, state, p, _ = linearized
+    x0 = pr.feasible_slacks(ref._x(state), p)
+    lbx, ubx = pr.x_bounds(x0)
+    pr.save_instance(tmp_path / "case.npz", x0, p, lbx, ubx)
+    inst = RefineProblem.load_instance(tmp_path / "case.npz")
+    assert inst["hand"] == "allegro" and inst["config"] == pr.config
+    a = pr.solve(inst["x0"], inst["p"], inst["lbx"], inst["ubx"])
+    b = pr.solve(x0, p, lbx, ubx)
+    np.testing.assert_array_equal(a["x"], b["x"])
+    assert a["return_status"] == b["return_status"]
+
+
+def test_bad_config():
+    with pytest.raises(InvalidConfig):
+        RefineConfig(epsilon_m=0.0005, solver_margin_m=0.001)
+    with pytest.raises(InvalidConfig, match="touch_links"):
+        RefineConfig(touch_links="palm")
