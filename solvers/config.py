@@ -33,10 +33,17 @@ class RefineConfig:
     per metre; self-collision between the ``self_slots`` closest non-adjacent link pairs within
     ``activation_m``, ≥ −``self_epsilon_m``.
 
-    Outer loop: at most ``max_outer`` linearizations; trust region ``trust_translation_m``,
+    Outer loop: at most ``max_outer`` linearizations, continued up to ``max_outer_recovery``
+    while the exact check still finds penetration; trust region ``trust_translation_m``,
     ``trust_rotation_rad``, ``trust_joint_rad`` per iteration; stop when the step is below
     ``step_tolerance`` (max-norm, m and rad). IPOPT: ``ipopt_tol``, ``ipopt_constr_viol_tol``,
-    ``ipopt_max_iter``.
+    ``ipopt_max_iter``, ``ipopt_mu_init``; ``ipopt_extra``: further (option, value) pairs.
+
+    Pregrasp: the first of ``pregrasp_tries`` (joint opening toward the open posture, rad;
+    wrist back-off along −palm normal, m) that is free of the object, else the least penetrating.
+
+    Squeeze: each finger's closing joints close until the finger touches the object (searched
+    up to ``squeeze_search_rad``), then by the hand's squeeze delta beyond contact.
     """
 
     contact_threshold_m: float = 0.02
@@ -47,7 +54,7 @@ class RefineConfig:
     lambda_touch: float = 10.0
     touch_scale_m: float = 0.01
     touch_links: str = "finger"
-    touch_gap_m: float = 0.002
+    touch_gap_m: float = 0.004
     epsilon_m: float = 0.001
     solver_margin_m: float = 0.0005
     activation_m: float = 0.02
@@ -57,6 +64,9 @@ class RefineConfig:
     self_slots: int = 6
     self_epsilon_m: float = 0.001
     max_outer: int = 4
+    max_outer_recovery: int = 8
+    squeeze_search_rad: float = 0.5
+    pregrasp_tries: tuple[tuple[float, float], ...] = ((0.3, 0.0), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
     trust_translation_m: float = 0.02
     trust_rotation_rad: float = 0.2
     trust_joint_rad: float = 0.3
@@ -64,8 +74,14 @@ class RefineConfig:
     ipopt_tol: float = 1.0e-3
     ipopt_constr_viol_tol: float = 1.0e-6
     ipopt_max_iter: int = 60
+    ipopt_mu_init: float = 0.01
+    ipopt_extra: tuple[tuple[str, object], ...] = ()
 
     def __post_init__(self):
+        object.__setattr__(self, "ipopt_extra", tuple(tuple(kv) for kv in self.ipopt_extra))  # hashable
+        object.__setattr__(self, "pregrasp_tries", tuple(tuple(float(v) for v in kv) for kv in self.pregrasp_tries))
+        if not self.pregrasp_tries or any(len(kv) != 2 or min(kv) < 0 for kv in self.pregrasp_tries):
+            raise InvalidConfig("pregrasp_tries must be (opening rad, back-off m) pairs, both >= 0")
         for name in ("contact_threshold_m", "proximity_scale_m", "proximity_scale_rad", "touch_scale_m", "epsilon_m",
                      "activation_m", "trust_translation_m", "trust_rotation_rad", "trust_joint_rad", "step_tolerance",
                      "ipopt_tol", "ipopt_constr_viol_tol"):
@@ -76,7 +92,7 @@ class RefineConfig:
                 raise InvalidConfig(f"{name} must be >= 0; got {getattr(self, name)}")
         if self.solver_margin_m >= self.epsilon_m:
             raise InvalidConfig("solver_margin_m must be smaller than epsilon_m")
-        for name in ("penetration_slots_per_body", "max_key_points", "max_outer", "ipopt_max_iter"):
+        for name in ("penetration_slots_per_body", "max_key_points", "max_outer", "max_outer_recovery", "ipopt_max_iter"):
             if int(getattr(self, name)) < 1:
                 raise InvalidConfig(f"{name} must be >= 1")
         if self.touch_links not in ("finger", "pad"):

@@ -216,8 +216,9 @@ class RefineProblem:
             "ipopt.max_iter": cfg.ipopt_max_iter,
             "ipopt.mumps_scaling": 0,
             "ipopt.warm_start_init_point": "yes",
-            "ipopt.mu_init": 1e-1,
+            "ipopt.mu_init": cfg.ipopt_mu_init,
         }
+        opts.update({f"ipopt.{k}": v for k, v in cfg.ipopt_extra})
         self.solver = ca.nlpsol("refine", "ipopt", {"x": xs, "p": p, "f": f_s, "g": g_s}, opts)
 
     # ------------------------------------------------------------------ helpers
@@ -290,5 +291,7 @@ class RefineProblem:
         with np.load(path, allow_pickle=False) as data:
             out = {k: data[k] for k in data.files}
         out["hand"] = str(out["hand"])
-        out["config"] = RefineConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(str(out["config"])).items()})
+        fields = json.loads(str(out["config"]))
+        fields["ipopt_extra"] = tuple(tuple(kv) for kv in fields.get("ipopt_extra", ()))
+        out["config"] = RefineConfig(**fields)
         return out

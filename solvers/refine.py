@@ -32,8 +32,6 @@ __all__ = ["RefineResult", "Refiner", "refine", "STATUSES", "IPOPT_OK"]
 
 STATUSES = ("ok", "penetration", "solver_failed")
 IPOPT_OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Search_Direction_Becomes_Too_Small")
-# pregrasp candidates tried in order: (joint opening toward the open posture, rad; wrist back-off, m)
-PREGRASP_TRIES = ((None, None), (0.3, 0.04), (0.5, 0.04), (0.5, 0.06), (0.8, 0.08), (1.2, 0.10))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,7 +101,7 @@ class Refiner:
         outer = inner = 0
         ipopt_status = "not_run"
         solved_ok = False
-        for outer in range(1, cfg.max_outer + 1):
+        for outer in range(1, max(cfg.max_outer, cfg.max_outer_recovery) + 1):
             p = lin.parameters(state, prior)
             lbx, ubx = pr.x_bounds(x)
             x_start = pr.feasible_slacks(np.clip(x, lbx, ubx), p)
@@ -116,8 +114,10 @@ class Refiner:
             x, lam_x, lam_g = x_new, sol["lam_x"], sol["lam_g"]
             u = pr.unpack_x(x)
             state = GraspState(prior.t0, prior.R0, u["dt"], u["dw"], hand.clip_joints(u["theta"]))
-            if step < cfg.step_tolerance:
-                break
+            if outer >= cfg.max_outer or step < cfg.step_tolerance:
+                # done, unless the exact check still finds penetration and recovery is allowed
+                if outer >= cfg.max_outer_recovery or lin.exact_check(state.wrist_pos, state.wrist_quat, state.theta).penetration <= cfg.epsilon_m:
+                    break
         t, q, th = state.wrist_pos, state.wrist_quat, state.theta
         after = lin.exact_check(t, q, th)
         if after.penetration <= cfg.epsilon_m and (solved_ok or after.contact_energy <= before.contact_energy):
@@ -129,27 +129,58 @@ class Refiner:
         pre, pre_pen = self.pregrasp(t, q, th)
         return {
             "wrist_pos": t, "wrist_quat": q, "joints": th,
-            "pregrasp": pre, "squeeze_joints": hand.squeeze_joints(th),
+            "pregrasp": pre, "squeeze_joints": self.squeeze(t, q, th),
             "status": status, "before": before, "after": after, "pregrasp_penetration": pre_pen,
             "outer_iterations": outer, "inner_iterations": inner, "ipopt_status": ipopt_status,
             "seconds": time.perf_counter() - t_start,
         }
 
+    def squeeze(self, t, q, th) -> np.ndarray:
+        """Squeeze posture: each finger closes until it touches, then by the hand's squeeze delta.
+
+        A finger already touching gets the delta alone; one that does not touch within
+        ``squeeze_search_rad`` of closing gets the search range plus the delta.
+        """
+        hand, lin, cfg = self.hand, self.linearizer, self.config
+        closing = hand.closing
+        out = np.array(th, dtype=float)
+        for finger in hand.fingers:
+            idx = [j for j in finger.joints if closing[j] != 0]
+            if not idx:
+                continue
+
+            def gap(a):
+                trial = np.array(th, dtype=float)
+                trial[idx] += a * closing[idx]
+                trial = hand.clip_joints(trial)
+                poses = hand.geom_poses(t, q, trial)
+                return min((self.obj.shape_distance(hand.geoms[g].shape, poses[g], lin.reach[g], 0.02)[0] for g in finger.geoms), default=np.inf)
+
+            if gap(0.0) <= 5e-4:
+                a = 0.0
+            elif gap(cfg.squeeze_search_rad) > 5e-4:
+                a = cfg.squeeze_search_rad
+            else:
+                lo, hi = 0.0, cfg.squeeze_search_rad
+                for _ in range(8):
+                    mid = 0.5 * (lo + hi)
+                    lo, hi = (mid, hi) if gap(mid) > 5e-4 else (lo, mid)
+                a = hi
+            out[idx] = np.asarray(th)[idx] + (a + hand.squeeze_delta) * closing[idx]
+        return hand.clip_joints(out)
+
     def pregrasp(self, t, q, th):
         """The first pregrasp candidate free of the object (else the least penetrating).
 
-        Candidates open the closing joints toward the open posture and back the wrist off along
-        −palm normal, by increasing amounts, starting with the hand's own rule.
+        Candidates (``config.pregrasp_tries``) open the closing joints toward the open posture
+        and back the wrist off along −palm normal, by increasing amounts.
         """
         hand, lin = self.hand, self.linearizer
         n = hand.palm_normal_world(t, q, th)
         best = None
-        for opening, backoff in PREGRASP_TRIES:
-            if opening is None:
-                cand = hand.pregrasp(t, q, th)
-            else:
-                step = np.clip(hand.open_posture - th, -opening, opening)
-                cand = (t - backoff * n, q.copy(), hand.clip_joints(th + np.where(hand.closing != 0, step, 0.0)))
+        for opening, backoff in self.config.pregrasp_tries:
+            step = np.clip(hand.open_posture - th, -opening, opening)
+            cand = (t - backoff * n, q.copy(), hand.clip_joints(th + np.where(hand.closing != 0, step, 0.0)))
             d = lin.min_distance(*cand)
             pen = max(0.0, -d)
             if best is None or pen < best[1]:

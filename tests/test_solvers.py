@@ -173,8 +173,8 @@ def test_joint_limits_and_couplings_hold():
 
 def test_infeasible_start_ends_with_a_failure_status(allegro_problem):
     hand = allegro_problem.hand
-    big = ObjectGeometry.from_mesh(trimesh.creation.box([0.3, 0.3, 0.3]))
-    t, q, th = palm_facing(hand, 0.15, -0.10)  # the whole hand 10 cm deep inside
+    big = ObjectGeometry.from_mesh(trimesh.creation.box([0.8, 0.8, 0.8]))
+    t, q, th = palm_facing(hand, 0.4, -0.4)  # the whole hand deep inside: no trust-region path out
     res = Refiner(hand, big, problem=allegro_problem).refine_one(t, q, th)
     assert res["status"] != "ok"
     assert res["after"].penetration > allegro_problem.config.epsilon_m
