@@ -133,9 +133,10 @@ def test_moved_mesh_geometry_is_moved(rng):
 
 @pytest.fixture(scope="module")
 def mug():
-    cup = trimesh.creation.revolve(np.array([[0, 0], [0.04, 0], [0.04, 0.1], [0.036, 0.1], [0.036, 0.004], [0, 0.004]]), sections=64)
-    g = ObjectGeometry.from_mesh(cup)
-    return cup, g
+    from optigrasp.objects import load_object
+
+    g = load_object("mug_v00")  # a thin-walled mug whose convex pieces ship with optigrasp
+    return g.mesh, g
 
 
 def test_cloud_geometry_is_fast_and_conservative(mug, rng):
