@@ -28,7 +28,7 @@ import zlib
 
 import numpy as np
 
-from optigrasp.dataset import FORMAT, GraspDataset, shard_path, write_json_atomic, write_shard
+from optigrasp.dataset import FORMAT, GraspDataset, shard_chain, write_json_atomic, write_shard
 from optigrasp.errors import InvalidConfig, InvalidDataset
 from optigrasp.grasps import GraspSet
 from optigrasp.provenance import provenance
@@ -227,11 +227,12 @@ def _object_job(args) -> dict:
 
     out_dir = pathlib.Path(out_dir)
     hand = load_hand(hand_name)
-    done = _existing_shards(out_dir, obj_name)
-    total = sum(n for _, n, _ in done)
-    k = len(done)
+    chain = shard_chain(out_dir, obj_name)
+    total = sum(n for _, _, n, _ in chain)
+    attempts = sum(a for *_, a in chain)
+    k = sum(u for _, u, _, _ in chain)  # the next unit of work
     sampler = judge = None
-    while total < per_object and k < config.max_shards_per_object:
+    while total < per_object and k < config.max_shards_per_object:  # k counts units of work
         if sampler is None:
             obj = load_object(obj_name)
             sampler, judge = GraspSampler(hand, obj, config), Judge(hand, obj, config.judge)
@@ -239,20 +240,9 @@ def _object_job(args) -> dict:
         grasps, taxes, per_tax = generate_shard(sampler, judge, object_seed(seed, obj_name, k), config.attempts_per_shard)
         write_shard(out_dir, obj_name, k, grasps, taxes, config.attempts_per_shard, per_tax, {"seed": seed, "seconds": time.perf_counter() - t0, "object": obj_name})
         total += len(grasps)
-        done.append((k, len(grasps), config.attempts_per_shard))
+        attempts += config.attempts_per_shard
         k += 1
-    return {"object": obj_name, "shards": [d[0] for d in done], "grasps": total, "attempts": sum(d[2] for d in done)}
-
-
-def _existing_shards(out_dir: pathlib.Path, obj: str) -> list[tuple[int, int, int]]:
-    """(index, grasps, attempts) of the consecutive complete shards 0, 1, ... of an object."""
-    out = []
-    k = 0
-    while shard_path(out_dir, obj, k).is_file():
-        with np.load(shard_path(out_dir, obj, k), allow_pickle=False) as data:
-            out.append((k, int(len(data["wrist_pos"])), int(data["attempts"])))
-        k += 1
-    return out
+    return {"object": obj_name, "units": k, "grasps": total, "attempts": attempts}
 
 
 def _write_index(out_dir: pathlib.Path, hand, config: DatagenConfig, seed: int, objects: dict, command: str | None) -> None:

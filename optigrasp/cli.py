@@ -212,8 +212,11 @@ def _print_dataset_info(info: dict, json_out: bool) -> None:
 
 
 def _cmd_dataset(args) -> int:
-    from optigrasp.dataset import GraspDataset
+    from optigrasp.dataset import GraspDataset, pack_dataset
 
+    if args.action == "pack":
+        merged = pack_dataset(args.dir)
+        print(f"packed {sum(merged.values())} shards of {len(merged)} objects into one shard each")
     info = GraspDataset(args.dir).validate()
     _print_dataset_info(info, args.json)
     return 0
@@ -283,8 +286,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", choices=["local", "ray"], default="local")
     p.set_defaults(func=_cmd_datagen)
 
-    p = sub.add_parser("dataset", help="validate a grasp dataset and print its counts")
-    p.add_argument("action", choices=["info"])
+    p = sub.add_parser("dataset", help="validate a grasp dataset and print its counts, or pack its shards")
+    p.add_argument("action", choices=["info", "pack"])
     p.add_argument("dir")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_dataset)

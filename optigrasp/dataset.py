@@ -2,16 +2,20 @@
 
 A dataset is a folder::
 
-    DIR/index.json                  what is in it (written atomically, derived from the shards)
-    DIR/shards/<object>/<k>.npz     shard k of one object: its accepted grasps (maybe none)
+    DIR/index.json                  what is in it (written atomically)
+    DIR/shards/<object>/<k>.npz     a shard of one object: its accepted grasps (maybe none)
 
 Each shard holds the grasp-file keys (``optigrasp.grasps``: wrist_pos, wrist_quat, joints,
 pregrasp_*, squeeze_joints, score, status) plus ``taxonomy`` (K,) int (index into the index's
-``taxonomies``), ``attempts`` () int, ``attempts_per_taxonomy`` (T,) int and ``meta`` (JSON:
-seed, elapsed seconds). Shards are written atomically (temporary file + rename), so a shard
-file that exists is complete; a reader never needs more than one shard in memory.
-``index.json``: ``format``, ``hand``, ``joint_names``, ``taxonomies``, ``config`` (generation
-settings), ``objects`` {name: {"shards": [k, ...], "grasps": n, "attempts": m}}, ``totals``.
+``taxonomies``), ``attempts`` () int, ``attempts_per_taxonomy`` (T,) int, ``units`` () int and
+``meta`` (JSON: seed, elapsed seconds). A generator writes one shard per unit of work (units
+= 1); ``pack`` merges an object's shards into one (units = how many it merged). The shards of
+an object form a chain: the first is ``0000.npz``, each next one starts at the unit after the
+previous one's last (k + units); files off the chain (left by an interrupted pack) are ignored.
+Shards are written atomically (temporary file + rename), so a shard file that exists is
+complete; a reader never needs more than one shard in memory. ``index.json``: ``format``,
+``hand``, ``joint_names``, ``taxonomies``, ``config`` (generation settings), ``objects``
+{name: {"grasps": n, "attempts": m, ...}}, ``totals``.
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ import numpy as np
 from optigrasp.errors import InvalidDataset, InvalidGraspFile
 from optigrasp.grasps import GraspSet, atomic_write_npz
 
-__all__ = ["FORMAT", "Shard", "GraspDataset", "write_shard", "write_json_atomic"]
+__all__ = ["FORMAT", "Shard", "GraspDataset", "write_shard", "write_json_atomic", "shard_chain", "pack_dataset"]
 
 FORMAT = "optigrasp-grasp-dataset/1"
 _GRASP_KEYS = ("wrist_pos", "wrist_quat", "joints", "pregrasp_wrist_pos", "pregrasp_wrist_quat", "pregrasp_joints", "squeeze_joints", "score", "status")
@@ -57,19 +61,39 @@ class Shard:
     attempts: int
     attempts_per_taxonomy: np.ndarray
     meta: dict
+    units: int = 1
 
 
 def shard_path(root: pathlib.Path, obj: str, k: int) -> pathlib.Path:
     return pathlib.Path(root) / "shards" / obj / f"{k:04d}.npz"
 
 
-def write_shard(root, obj: str, k: int, grasps: GraspSet, taxonomy, attempts: int, attempts_per_taxonomy, meta: dict) -> pathlib.Path:
-    """Write shard k of object ``obj`` atomically."""
+def shard_chain(root, obj: str) -> list[tuple[int, int, int, int]]:
+    """(k, units, grasps, attempts) of the shards on an object's chain, in order."""
+    out, k = [], 0
+    while True:
+        path = shard_path(root, obj, k)
+        if not path.is_file():
+            return out
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                units = int(data["units"]) if "units" in data.files else 1
+                out.append((k, units, int(len(data["wrist_pos"])), int(data["attempts"])))
+        except Exception as e:  # zip, pickle or key errors of a damaged file
+            raise InvalidDataset(f"{path}: unreadable shard ({e})") from None
+        if units < 1:
+            raise InvalidDataset(f"{path}: units must be >= 1")
+        k += units
+
+
+def write_shard(root, obj: str, k: int, grasps: GraspSet, taxonomy, attempts: int, attempts_per_taxonomy, meta: dict, units: int = 1) -> pathlib.Path:
+    """Write the shard of object ``obj`` that starts at unit ``k`` (and spans ``units``), atomically."""
     arrays = {name: np.asarray(getattr(grasps, name)) for name in _GRASP_KEYS}
     arrays["status"] = np.asarray(grasps.status, dtype=str)
     arrays.update(
         taxonomy=np.asarray(taxonomy, dtype=np.int16),
         attempts=np.array(int(attempts)),
+        units=np.array(int(units)),
         attempts_per_taxonomy=np.asarray(attempts_per_taxonomy, dtype=np.int64),
         meta=np.array(json.dumps(meta, sort_keys=True)),
     )
@@ -105,7 +129,8 @@ class GraspDataset:
         return sorted(self.index["objects"])
 
     def shard_indices(self, obj: str) -> list[int]:
-        return list(self.index["objects"][obj]["shards"])
+        """First units of the shards of ``obj`` (the chain on disk)."""
+        return [k for k, *_ in shard_chain(self.root, obj)]
 
     def load_shard(self, obj: str, k: int) -> Shard:
         path = shard_path(self.root, obj, k)
@@ -126,7 +151,8 @@ class GraspDataset:
         taxonomy = arrays["taxonomy"].astype(int)
         if taxonomy.shape != (len(grasps),) or np.any((taxonomy < 0) | (taxonomy >= len(self.taxonomies))):
             raise InvalidDataset(f"{path}: taxonomy must be ({len(grasps)},) indices below {len(self.taxonomies)}")
-        return Shard(obj, k, grasps, taxonomy, int(arrays["attempts"]), arrays["attempts_per_taxonomy"].astype(int), json.loads(str(arrays["meta"])))
+        units = int(arrays["units"]) if "units" in arrays else 1
+        return Shard(obj, k, grasps, taxonomy, int(arrays["attempts"]), arrays["attempts_per_taxonomy"].astype(int), json.loads(str(arrays["meta"])), units)
 
     def shards(self):
         """Every shard, object by object, one at a time."""
@@ -162,3 +188,32 @@ class GraspDataset:
             "per_hand": {self.hand: grasps},
             "per_object": per_object,
         }
+
+
+def pack_dataset(root) -> dict:
+    """Merge every object's shards into one shard per object (same grasps, same counts).
+
+    Safe to interrupt: the packed shard replaces ``0000.npz`` atomically and spans all units, so
+    the old shards fall off the chain before they are deleted. Returns {object: shards merged}.
+    """
+    ds = GraspDataset(root)
+    merged = {}
+    for obj in ds.objects:
+        chain = shard_chain(ds.root, obj)
+        if len(chain) > 1:
+            shards = [ds.load_shard(obj, k) for k, *_ in chain]
+            grasps = GraspSet.concatenate([s.grasps for s in shards], meta={})
+            write_shard(
+                ds.root, obj, 0, grasps,
+                np.concatenate([s.taxonomy for s in shards]),
+                sum(s.attempts for s in shards),
+                np.sum([s.attempts_per_taxonomy for s in shards], axis=0),
+                {"packed": [s.meta for s in shards]},
+                units=sum(s.units for s in shards),
+            )
+            merged[obj] = len(chain)
+        on_chain = {shard_path(ds.root, obj, k).name for k, *_ in shard_chain(ds.root, obj)}
+        for path in (ds.root / "shards" / obj).glob("*.npz"):
+            if path.name not in on_chain:
+                path.unlink()
+    return merged

@@ -142,3 +142,40 @@ def test_sampling_planner_returns_the_best(allegro):
     best, stats = sample_grasps(allegro, load_object("cylinder_v00"), k=2, attempts=20, seed=3)
     assert stats["attempts"] == 20 and len(best) == min(2, stats["accepted"])
     assert np.all(np.diff(best.score) <= 0)
+
+
+def all_grasps(root):
+    ds = GraspDataset(root)
+    out = {}
+    for obj in ds.objects:
+        shards = [ds.load_shard(obj, k) for k in ds.shard_indices(obj)]
+        out[obj] = (np.concatenate([s.grasps.joints for s in shards]), np.concatenate([s.taxonomy for s in shards]), sum(s.attempts for s in shards))
+    return out
+
+
+def test_pack_keeps_the_grasps_and_generation_continues_after_it(reference, tmp_path):
+    import shutil
+
+    from optigrasp.dataset import pack_dataset
+
+    root, info = reference
+    packed = tmp_path / "packed"
+    shutil.copytree(root, packed)
+    before = all_grasps(packed)
+    pack_dataset(packed)
+    after = all_grasps(packed)
+    assert before.keys() == after.keys()
+    for obj in before:
+        np.testing.assert_array_equal(before[obj][0], after[obj][0])
+        np.testing.assert_array_equal(before[obj][1], after[obj][1])
+        assert before[obj][2] == after[obj][2]
+        assert len(list((packed / "shards" / obj).glob("*.npz"))) == 1
+    assert GraspDataset(packed).validate()["grasps"] == info["grasps"]
+    # asking for more grasps continues after the packed units, exactly as a fresh run would
+    run_datagen("allegro", OBJECTS, packed, per_object=6, seed=7, workers=1, config=CFG)
+    fresh = tmp_path / "fresh"
+    run_datagen("allegro", OBJECTS, fresh, per_object=6, seed=7, workers=1, config=CFG)
+    a, b = all_grasps(packed), all_grasps(fresh)
+    for obj in a:
+        np.testing.assert_array_equal(a[obj][0], b[obj][0])
+        assert a[obj][2] == b[obj][2]
