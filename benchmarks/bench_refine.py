@@ -2,13 +2,14 @@
 
     python benchmarks/bench_refine.py [--max-grasps K] [--rows default,seed] [--json]
 
-Coarse grasps: the grasps of assets/benchmarks/allegro_validation_grasps (made by
-``optigrasp datagen`` on 30 validation objects, seed 1; they passed the seed test), each
+Coarse grasps, two sets: (1) the grasps of assets/benchmarks/allegro_validation_grasps (made
+by ``optigrasp datagen`` on 30 validation objects, seed 1; they passed the seed test) and (2)
+DexGraspBench's hand-built reference grasps (../shared/judge-cases, when present); each grasp
 perturbed once (fixed seed) by a wrist translation N(0, 1.5 cm) per axis clipped to 3 cm, a
 wrist rotation N(0, 8°) per axis and joint noise N(0, 0.1 rad) — seeds within 3 cm of the
 object. Rows: ``unrefined`` (the perturbed seeds as they are), ``default`` (RefineConfig()),
 ``seed`` (DVGG's literal terms: contact energy above 2 cm, proximity, penetration constraints;
-no touch term), and any RefineConfig JSON given with ``--row NAME=JSON``. Figures per row:
+no touch or opposition term), and any RefineConfig JSON given with ``--row NAME=JSON``. Figures per row:
 median and 90th-percentile seconds per refined grasp on one core, outer and IPOPT iterations,
 penetration before/after (exact, coal) and at the pregrasp, share of grasps with judged
 penetration ≤ 1 mm at grasp and pregrasp, and judged success (PROTOCOL.md §1, fc setting).
@@ -44,6 +45,8 @@ def perturbed_seeds(hand, grasps, rng):
 def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--dataset", type=pathlib.Path, default=ROOT / "assets" / "benchmarks" / "allegro_validation_grasps")
+    parser.add_argument("--judge-cases", type=pathlib.Path, default=ROOT.parent / "shared" / "judge-cases",
+                        help="also refine DexGraspBench's hand-built reference grasps (perturbed the same way), if present")
     parser.add_argument("--max-grasps", type=int, default=150)
     parser.add_argument("--row", action="append", default=[], help="NAME=JSON of RefineConfig fields")
     parser.add_argument("--json", action="store_true")
@@ -57,84 +60,93 @@ def main() -> int:
     from optigrasp.solvers.config import RefineConfig
     from optigrasp.solvers.refine import Refiner
 
-    rows_cfg = {"default": RefineConfig(), "seed": RefineConfig(lambda_touch=0.0)}
+    rows_cfg = {"default": RefineConfig(), "seed": RefineConfig(lambda_touch=0.0, lambda_opposition=0.0)}
     for spec in args.row:
         name, js = spec.split("=", 1)
         rows_cfg[name] = RefineConfig(**json.loads(js))
     ds = GraspDataset(args.dataset)
     hand = load_hand(ds.hand)
     rng = np.random.default_rng(2026)
-    per_object = []
+    sets = {"validation": []}
     total = 0
     for obj_name in ds.objects:
         shards = [ds.load_shard(obj_name, k) for k in ds.shard_indices(obj_name)]
-        sets = [s.grasps for s in shards if len(s.grasps)]
-        if not sets:
+        grasp_sets = [s.grasps for s in shards if len(s.grasps)]
+        if not grasp_sets:
             continue
-        g = GraspSet.concatenate(sets)
+        g = GraspSet.concatenate(grasp_sets)
         g = g.subset(slice(0, max(0, min(len(g), args.max_grasps - total))))
         if len(g) == 0:
             break
-        per_object.append((obj_name, g, perturbed_seeds(hand, g, rng)))
+        sets["validation"].append((obj_name, lambda name=obj_name: load_object(name), g, perturbed_seeds(hand, g, rng)))
         total += len(g)
+    if (args.judge_cases / "dexgraspbench_reference.json").is_file():
+        from optigrasp.geometry import ObjectGeometry
 
-    results = {name: {"seconds": [], "outer": [], "inner": [], "pen_before": [], "pen_after": [], "pen_pregrasp": [], "ok": [],
-                      "judged_success": [], "judged_pen_ok": []} for name in ["unrefined", *rows_cfg]}
-    original_success = []
+        sets["dexgraspbench_cases"] = []
+        for case, mesh in (("allegro_sphere", "sphere6cm.obj"), ("allegro_cyl", "cyl6x12.obj")):
+            g = GraspSet.load(args.judge_cases / f"{case}.npz")
+            sets["dexgraspbench_cases"].append((case, lambda m=mesh: ObjectGeometry.from_mesh(args.judge_cases / m), g, perturbed_seeds(hand, g, rng)))
+
+    summary = {"sets": {}}
     t_start = time.perf_counter()
-    for obj_name, originals, seeds in per_object:
-        obj = load_object(obj_name)
-        judge = Judge(hand, obj)
-        original_success.extend(judge(originals).success.tolist())
-        r0 = judge(seeds)
-        u = results["unrefined"]
-        u["judged_success"].extend(r0.success.tolist())
-        u["pen_after"].extend((r0.penetration_depth_mm / 1e3).tolist())
-        for name, cfg in rows_cfg.items():
-            ref = Refiner(hand, obj, cfg)
-            res = ref(seeds)
-            jr = judge(res.grasps)
-            pre_pen = res.pregrasp_penetration
-            row = results[name]
-            row["seconds"].extend(res.seconds.tolist())
-            row["outer"].extend(res.outer_iterations.tolist())
-            row["inner"].extend(res.inner_iterations.tolist())
-            row["pen_before"].extend(res.penetration_before.tolist())
-            row["pen_after"].extend(res.penetration.tolist())
-            row["pen_pregrasp"].extend(pre_pen.tolist())
-            row["ok"].extend((res.status == "ok").tolist())
-            row["judged_success"].extend(jr.success.tolist())
-            row["judged_pen_ok"].extend(((jr.penetration_depth_mm <= 1.0) & (pre_pen <= 1e-3)).tolist())
-    summary = {"grasps": total, "objects": len(per_object), "original_judged_success": float(np.mean(original_success)), "rows": {}}
-    for name, row in results.items():
-        out = {"judged_success": float(np.mean(row["judged_success"]))}
-        if row["seconds"]:
-            s = np.array(row["seconds"])
-            out.update(
-                seconds_median=float(np.median(s)), seconds_p90=float(np.percentile(s, 90)),
-                outer_mean=float(np.mean(row["outer"])), inner_mean=float(np.mean(row["inner"])),
-                penetration_before_mm_max=1e3 * float(np.max(row["pen_before"])), penetration_after_mm_max=1e3 * float(np.max(row["pen_after"])),
-                penetration_after_mm_p99=1e3 * float(np.percentile(row["pen_after"], 99)),
-                pregrasp_penetration_mm_max=1e3 * float(np.max(row["pen_pregrasp"])),
-                judged_penetration_ok=float(np.mean(row["judged_pen_ok"])), status_ok=float(np.mean(row["ok"])),
-            )
-        else:
-            out["penetration_mm_max"] = 1e3 * float(np.max(row["pen_after"]))
-        summary["rows"][name] = out
+    for set_name, items in sets.items():
+        results = {name: {"seconds": [], "outer": [], "inner": [], "pen_before": [], "pen_after": [], "pen_pregrasp": [], "ok": [],
+                          "judged_success": [], "judged_pen_ok": []} for name in ["unrefined", *rows_cfg]}
+        original_success = []
+        for obj_name, make_obj, originals, seeds in items:
+            obj = make_obj()
+            judge = Judge(hand, obj)
+            original_success.extend(judge(originals).success.tolist())
+            r0 = judge(seeds)
+            u = results["unrefined"]
+            u["judged_success"].extend(r0.success.tolist())
+            u["pen_after"].extend((r0.penetration_depth_mm / 1e3).tolist())
+            for name, cfg in rows_cfg.items():
+                res = Refiner(hand, obj, cfg)(seeds)
+                jr = judge(res.grasps)
+                pre_pen = res.pregrasp_penetration
+                row = results[name]
+                row["seconds"].extend(res.seconds.tolist())
+                row["outer"].extend(res.outer_iterations.tolist())
+                row["inner"].extend(res.inner_iterations.tolist())
+                row["pen_before"].extend(res.penetration_before.tolist())
+                row["pen_after"].extend(res.penetration.tolist())
+                row["pen_pregrasp"].extend(pre_pen.tolist())
+                row["ok"].extend((res.status == "ok").tolist())
+                row["judged_success"].extend(jr.success.tolist())
+                row["judged_pen_ok"].extend(((jr.penetration_depth_mm <= 1.0) & (pre_pen <= 1e-3)).tolist())
+        out_set = {"grasps": sum(len(it[2]) for it in items), "objects": len(items), "original_judged_success": float(np.mean(original_success)), "rows": {}}
+        for name, row in results.items():
+            out = {"judged_success": float(np.mean(row["judged_success"]))}
+            if row["seconds"]:
+                s_ = np.array(row["seconds"])
+                out.update(
+                    seconds_median=float(np.median(s_)), seconds_p90=float(np.percentile(s_, 90)),
+                    outer_mean=float(np.mean(row["outer"])), inner_mean=float(np.mean(row["inner"])),
+                    penetration_before_mm_max=1e3 * float(np.max(row["pen_before"])), penetration_after_mm_max=1e3 * float(np.max(row["pen_after"])),
+                    pregrasp_penetration_mm_max=1e3 * float(np.max(row["pen_pregrasp"])),
+                    judged_penetration_ok=float(np.mean(row["judged_pen_ok"])), status_ok=float(np.mean(row["ok"])),
+                )
+            else:
+                out["penetration_mm_max"] = 1e3 * float(np.max(row["pen_after"]))
+            out_set["rows"][name] = out
+        summary["sets"][set_name] = out_set
     summary["configs"] = {name: cfg.to_dict() for name, cfg in rows_cfg.items()}
     summary["wall_seconds"] = time.perf_counter() - t_start
     summary["provenance"] = provenance()
     if args.json:
         print(json.dumps(summary))
         return 0
-    print(f"{total} perturbed grasps on {len(per_object)} validation objects (the unperturbed ones: judged success {100 * summary['original_judged_success']:.1f} %)")
-    print(f"{'row':12s} {'success':>8s} {'pen≤1mm':>8s} {'ok':>6s} {'med s':>7s} {'p90 s':>7s} {'outer':>6s} {'ipopt':>6s} {'pen before':>11s} {'after max':>10s} {'pregrasp':>9s}")
-    for name, o in summary["rows"].items():
-        if "seconds_median" in o:
-            print(f"{name:12s} {100 * o['judged_success']:7.1f}% {100 * o['judged_penetration_ok']:7.1f}% {100 * o['status_ok']:5.1f}% {o['seconds_median']:7.3f} {o['seconds_p90']:7.3f} "
-                  f"{o['outer_mean']:6.2f} {o['inner_mean']:6.1f} {o['penetration_before_mm_max']:9.1f}mm {o['penetration_after_mm_max']:8.2f}mm {o['pregrasp_penetration_mm_max']:7.2f}mm")
-        else:
-            print(f"{name:12s} {100 * o['judged_success']:7.1f}%   (penetration up to {o['penetration_mm_max']:.1f} mm)")
+    for set_name, out_set in summary["sets"].items():
+        print(f"{set_name}: {out_set['grasps']} perturbed grasps on {out_set['objects']} objects (the unperturbed ones: judged success {100 * out_set['original_judged_success']:.1f} %)")
+        print(f"  {'row':10s} {'success':>8s} {'pen≤1mm':>8s} {'ok':>6s} {'med s':>7s} {'p90 s':>7s} {'outer':>6s} {'ipopt':>6s} {'pen before':>11s} {'after max':>10s} {'pregrasp':>9s}")
+        for name, o in out_set["rows"].items():
+            if "seconds_median" in o:
+                print(f"  {name:10s} {100 * o['judged_success']:7.1f}% {100 * o['judged_penetration_ok']:7.1f}% {100 * o['status_ok']:5.1f}% {o['seconds_median']:7.3f} {o['seconds_p90']:7.3f} "
+                      f"{o['outer_mean']:6.2f} {o['inner_mean']:6.1f} {o['penetration_before_mm_max']:9.1f}mm {o['penetration_after_mm_max']:8.2f}mm {o['pregrasp_penetration_mm_max']:7.2f}mm")
+            else:
+                print(f"  {name:10s} {100 * o['judged_success']:7.1f}%   (penetration up to {o['penetration_mm_max']:.1f} mm)")
     print(f"commit {summary['provenance']['commit']}; wall {summary['wall_seconds']:.0f} s")
     return 0
 

@@ -25,6 +25,8 @@ class RefineConfig:
     (``touch_links="finger"``) or on its fingertip and distal links only (``"pad"``): every
     finger comes to ``touch_gap_m`` of the surface (the judge's squeeze closes the gap; fingers
     already pressing at the grasp posture push a free object away while the hand closes).
+    ``lambda_opposition`` × ‖Σ_f u_f‖², u_f the unit direction from the object's centre to the
+    finger's touch point: unit normal forces (normals taken radially) balance.
 
     Constraints: penetration planes linearized at every outer iteration, for the object pieces
     within ``activation_m`` of a geom, at its key points (≤ ``max_key_points`` of them); per link the
@@ -55,6 +57,7 @@ class RefineConfig:
     touch_scale_m: float = 0.01
     touch_links: str = "finger"
     touch_gap_m: float = 0.004
+    lambda_opposition: float = 10.0
     epsilon_m: float = 0.001
     solver_margin_m: float = 0.0005
     activation_m: float = 0.02
@@ -87,7 +90,7 @@ class RefineConfig:
                      "ipopt_tol", "ipopt_constr_viol_tol"):
             if not getattr(self, name) > 0:
                 raise InvalidConfig(f"{name} must be > 0; got {getattr(self, name)}")
-        for name in ("lambda_ce", "lambda_d", "lambda_touch", "lambda_slack", "solver_margin_m", "self_epsilon_m"):
+        for name in ("lambda_ce", "lambda_d", "lambda_touch", "lambda_opposition", "lambda_slack", "solver_margin_m", "self_epsilon_m"):
             if getattr(self, name) < 0:
                 raise InvalidConfig(f"{name} must be >= 0; got {getattr(self, name)}")
         if self.solver_margin_m >= self.epsilon_m:

@@ -123,6 +123,7 @@ class Linearizer:
             idx = np.flatnonzero(np.isin(cand.body, list(links)))
             if len(idx):
                 self.pad_points.append(idx)
+        self.center = obj.mass_properties().center_of_mass if obj.mesh is not None else obj.surface_points.mean(0)
         self.piece_lo = np.array([p.vertices.min(0) for p in obj.pieces])
         self.piece_hi = np.array([p.vertices.max(0) for p in obj.pieces])
 
@@ -203,6 +204,7 @@ class Linearizer:
         values = {
             "t0": prior.t0, "R0": prior.R0, "theta0": prior.theta,
             "surface_point": query.nearest, "surface_normal": query.normal, "touch_weight": touch,
+            "object_center": self.center,
             "pen_point": pen_point, "pen_normal": pen_normal, "pen_offset": pen_offset,
             "self_body_a": np.zeros((S, nb)), "self_point_a": np.zeros((S, 3)),
             "self_body_b": np.zeros((S, nb)), "self_point_b": np.zeros((S, 3)),

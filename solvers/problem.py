@@ -100,7 +100,7 @@ class RefineProblem:
         self.layout = _layout(
             [
                 ("t0", (3,)), ("R0", (3, 3)), ("theta0", (n,)),
-                ("surface_point", (N, 3)), ("surface_normal", (N, 3)), ("touch_weight", (N,)),
+                ("surface_point", (N, 3)), ("surface_normal", (N, 3)), ("touch_weight", (N,)), ("object_center", (3,)),
                 ("pen_point", (C, 3)), ("pen_normal", (C, 3)), ("pen_offset", (C,)),
                 ("self_body_a", (S, nb)), ("self_point_a", (S, 3)), ("self_body_b", (S, nb)), ("self_point_b", (S, 3)),
                 ("self_normal", (S, 3)), ("self_active", (S,)),
@@ -142,7 +142,13 @@ class RefineProblem:
             + ca.sumsqr(th - theta0) / cfg.proximity_scale_rad**2
         )
         slack = ca.sum1(sig) + ca.sum1(sig_self)
-        f = cfg.lambda_ce * energy + cfg.lambda_touch * touch + cfg.lambda_d * proximity + cfg.lambda_slack * slack
+        # opposition: the directions from the object's centre to the touching contacts balance
+        # (the force balance of unit normal forces with normals approximated radially)
+        pts = [world(int(cand.body[i]), ca.DM(cand.pos[i])) for i in range(N)]
+        oc = P["object_center"]
+        balance = sum(P["touch_weight"][i] * (pts[i] - oc) / ca.sqrt(ca.sumsqr(pts[i] - oc) + 1e-6) for i in range(N))
+        opposition = ca.sumsqr(balance)
+        f = cfg.lambda_ce * energy + cfg.lambda_touch * touch + cfg.lambda_d * proximity + cfg.lambda_slack * slack + cfg.lambda_opposition * opposition
 
         # constraints: contact-energy slacks, penetration planes, self collision, couplings
         g_ce = s_ce - d  # >= -T
@@ -193,6 +199,7 @@ class RefineProblem:
             "touch": ca.Function("touch", [x, p], [touch]),
             "proximity": ca.Function("proximity", [x, p], [proximity]),
             "slack": ca.Function("slack", [x, p], [slack]),
+            "opposition": ca.Function("opposition", [x, p], [opposition]),
             "objective": ca.Function("objective", [x, p], [f]),
             "constraints": ca.Function("constraints", [x, p], [g]),
         }
