@@ -84,6 +84,7 @@ def main() -> int:
         from optigrasp.geometry import ObjectGeometry
 
         sets["dexgraspbench_cases"] = []
+        rng = np.random.default_rng(2027)  # its own stream: the same seeds whatever --max-grasps is
         for case, mesh in (("allegro_sphere", "sphere6cm.obj"), ("allegro_cyl", "cyl6x12.obj")):
             g = GraspSet.load(args.judge_cases / f"{case}.npz")
             sets["dexgraspbench_cases"].append((case, lambda m=mesh: ObjectGeometry.from_mesh(args.judge_cases / m), g, perturbed_seeds(hand, g, rng)))

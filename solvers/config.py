@@ -66,7 +66,7 @@ class RefineConfig:
     lambda_slack: float = 1.0e4
     self_slots: int = 6
     self_epsilon_m: float = 0.001
-    max_outer: int = 4
+    max_outer: int = 2
     max_outer_recovery: int = 8
     squeeze_search_rad: float = 0.5
     pregrasp_tries: tuple[tuple[float, float], ...] = ((0.3, 0.0), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
