@@ -13,6 +13,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from optigrasp.kinematics.tree import is_below
 from optigrasp.mjcf import ROOT_BODY, ROOT_JOINT
 
 __all__ = ["GraspScene", "MOCAP_BODY", "OBJECT_BODY", "OBJECT_JOINT"]
@@ -90,7 +91,7 @@ class GraspScene:
         self.joint_qpos = np.array(
             [m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in hand.joint_names]
         )
-        hand_bodies = {b for b in range(m.nbody) if _is_below(m, b, self.root_body) or b == self.root_body}
+        hand_bodies = {b for b in range(m.nbody) if is_below(m, b, self.root_body) or b == self.root_body}
         self.geom_is_hand = np.array([int(m.geom_bodyid[g]) in hand_bodies for g in range(m.ngeom)])
         self.geom_is_object = m.geom_bodyid == self.object_body
 
@@ -133,12 +134,3 @@ class GraspScene:
         d = self.data
         dists = [float(c.dist) for c in d.contact[: d.ncon] if self.geom_is_hand[int(c.geom1)] and self.geom_is_hand[int(c.geom2)]]
         return min(dists, default=0.0)
-
-
-def _is_below(model, body: int, root: int) -> bool:
-    b = body
-    while b != 0:
-        b = int(model.body_parentid[b])
-        if b == root:
-            return True
-    return False

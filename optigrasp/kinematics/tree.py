@@ -19,7 +19,7 @@ import numpy as np
 
 from optigrasp.errors import UnsupportedHandModel
 
-__all__ = ["KinematicTree"]
+__all__ = ["KinematicTree", "is_below"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,7 +72,7 @@ class KinematicTree:
 
         Every body below the root must carry at most one joint, a hinge.
         """
-        below = [b for b in range(model.nbody) if _is_below(model, b, root_body)]
+        below = [b for b in range(model.nbody) if is_below(model, b, root_body)]
         index = {b: i for i, b in enumerate(below)}
         parent, joint = [], []
         joint_names, axes, anchors, refs = [], [], [], []
@@ -110,7 +110,8 @@ class KinematicTree:
         )
 
 
-def _is_below(model: mujoco.MjModel, body: int, root: int) -> bool:
+def is_below(model: mujoco.MjModel, body: int, root: int) -> bool:
+    """Whether ``body`` is a descendant of ``root`` in ``model``."""
     b = body
     while b != 0:
         b = int(model.body_parentid[b])
