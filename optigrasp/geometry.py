@@ -17,7 +17,9 @@ sampling error, so
     |d| = sqrt((n·(p − s))² + max(0, |t| − h)²),
 
 exact on flat faces and within ~h of the Euclidean distance near edges and corners. The sign
-is a vote of the 8 nearest samples, Σ_k n_k·(p − s_k) / (|p − s_k| + h) < 0 meaning inside.
+is a vote of the 8 nearest samples, Σ_k n_k·(p − s_k) / (|p − s_k| + h) < 0 meaning inside,
+checked against the convex pieces: for a mesh, a point outside every piece is outside (the
+pieces cover the mesh); for a cloud, a point inside a piece is inside (conservative).
 """
 
 from __future__ import annotations
@@ -327,8 +329,11 @@ class ObjectGeometry:
         # nearest sample may lie on a face seen edge-on (normal part ~0), its neighbour not.
         votes = np.einsum("nkj,nkj->nk", p[:, None] - self.surface_points[idx_k], self.surface_normals[idx_k])
         sign = np.where(np.sum(votes / (dist_k + self.spacing), axis=1) < 0, -1.0, 1.0)
-        if self.conservative:
-            sign = np.where(self.contains(p), -1.0, sign)
+        inside_pieces = self.contains(p)
+        if self.conservative:  # cloud geometry: inside the pieces reads inside
+            sign = np.where(inside_pieces, -1.0, sign)
+        else:  # mesh geometry: the pieces cover the mesh, so outside them is outside (thin spikes
+            sign = np.where(inside_pieces, sign, 1.0)  # can mislead the vote far from the surface)
         # nearest point: the query's foot on the sample's tangent plane, kept within h of s
         nearest = s + tangential * (1.0 - excess / np.maximum(t_norm, 1e-300))[:, None]
         return SurfaceQuery(distance=sign * magnitude, nearest=nearest, normal=n)
@@ -362,8 +367,13 @@ class ObjectGeometry:
         return best
 
     def sample(self, n: int = 2048) -> np.ndarray:
-        """(n, 3) surface points by farthest point sampling of the surface samples (deterministic)."""
-        return self.surface_points[farthest_point_sampling(self.surface_points, n)]
+        """(n, 3) surface points by farthest point sampling of the surface samples (deterministic).
+
+        The candidates are the first 4n surface samples (they are uniformly random already), which
+        keeps the sampling O(n²) instead of O(n · samples).
+        """
+        candidates = self.surface_points[: max(4 * n, 1)]
+        return candidates[farthest_point_sampling(candidates, n)]
 
     @property
     def extent(self) -> float:
