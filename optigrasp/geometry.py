@@ -329,11 +329,12 @@ class ObjectGeometry:
         # nearest sample may lie on a face seen edge-on (normal part ~0), its neighbour not.
         votes = np.einsum("nkj,nkj->nk", p[:, None] - self.surface_points[idx_k], self.surface_normals[idx_k])
         sign = np.where(np.sum(votes / (dist_k + self.spacing), axis=1) < 0, -1.0, 1.0)
-        inside_pieces = self.contains(p)
         if self.conservative:  # cloud geometry: inside the pieces reads inside
-            sign = np.where(inside_pieces, -1.0, sign)
+            sign = np.where(self.contains(p), -1.0, sign)
         else:  # mesh geometry: the pieces cover the mesh, so outside them is outside (thin spikes
-            sign = np.where(inside_pieces, sign, 1.0)  # can mislead the vote far from the surface)
+            neg = np.flatnonzero(sign < 0)  # can mislead the vote far from the surface)
+            if len(neg):
+                sign[neg[~self.contains(p[neg])]] = 1.0
         # nearest point: the query's foot on the sample's tangent plane, kept within h of s
         nearest = s + tangential * (1.0 - excess / np.maximum(t_norm, 1e-300))[:, None]
         return SurfaceQuery(distance=sign * magnitude, nearest=nearest, normal=n)
