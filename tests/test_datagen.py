@@ -179,3 +179,14 @@ def test_pack_keeps_the_grasps_and_generation_continues_after_it(reference, tmp_
     for obj in a:
         np.testing.assert_array_equal(a[obj][0], b[obj][0])
         assert a[obj][2] == b[obj][2]
+
+
+def test_bundled_dataset_is_valid():
+    from optigrasp import assets
+
+    ds = GraspDataset(assets.path("datasets", "allegro"))
+    info = ds.validate()
+    assert ds.hand == "allegro" and info["objects"] >= 50 and info["grasps"] >= 1000
+    from optigrasp.objects import object_names
+
+    assert set(ds.objects) <= set(object_names("train"))  # training objects only
