@@ -157,9 +157,11 @@ def _cmd_render(args) -> int:
     obj, _ = _object_geometry(args.object)
     if args.grid:
         n = min(args.grid, len(grasps))
-        cfg = RenderConfig(width=args.width // min(n, 4) * 2, height=args.height // min(n, 4) * 2)
+        columns = min(n, 4)
+        rows = -(-n // columns)
+        cfg = RenderConfig(width=args.width // columns, height=args.height // rows)  # the grid fills WIDTH×HEIGHT
         images = [render_grasp(hand, obj, grasps, i, cfg) for i in range(n)]
-        image = tile_images(images, columns=min(n, 4))
+        image = tile_images(images, columns=columns)
     else:
         if not 0 <= args.index < len(grasps):
             raise InvalidGraspFile(f"--index {args.index} is out of range: the file holds {len(grasps)} grasps")
