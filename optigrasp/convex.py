@@ -135,7 +135,10 @@ def decompose(mesh: trimesh.Trimesh, config: CoacdConfig | None = None, write_to
     for d in dirs:
         path = d / f"{key}.npz"
         if path.is_file():
-            return _load(path)
+            pieces = _load(path)
+            if write_to is not None and not (write_to / path.name).is_file():
+                _save(write_to / path.name, pieces)  # asked for a copy where it is wanted
+            return pieces
     if _is_convex(mesh):
         pieces = [np.asarray(mesh.convex_hull.vertices, dtype=float)]
     else:
