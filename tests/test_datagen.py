@@ -190,3 +190,23 @@ def test_bundled_dataset_is_valid():
     from optigrasp.objects import object_names
 
     assert set(ds.objects) <= set(object_names("train"))  # training objects only
+
+
+@pytest.mark.ray
+def test_ray_backend_gives_the_local_dataset(reference, tmp_path):
+    """Runs only where the ray extra is installed (pip install 'optigrasp[ray]')."""
+    ray = pytest.importorskip("ray")
+    root, _ = reference
+    try:
+        run_datagen("allegro", OBJECTS, tmp_path, per_object=3, seed=7, workers=2, backend="ray", config=CFG)
+    finally:
+        if ray.is_initialized():
+            ray.shutdown()
+    assert_same(shard_arrays(root), shard_arrays(tmp_path))
+
+
+def test_unknown_backend_is_refused(tmp_path):
+    from optigrasp.errors import InvalidConfig
+
+    with pytest.raises(InvalidConfig, match="local, ray"):
+        run_datagen("allegro", OBJECTS[:1], tmp_path, per_object=1, seed=7, workers=1, backend="slurm", config=CFG)
