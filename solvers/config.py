@@ -39,7 +39,7 @@ class RefineConfig:
     while the exact check still finds penetration; trust region ``trust_translation_m``,
     ``trust_rotation_rad``, ``trust_joint_rad`` per iteration; stop when the step is below
     ``step_tolerance`` (max-norm, m and rad). IPOPT: ``ipopt_tol``, ``ipopt_constr_viol_tol``,
-    ``ipopt_max_iter``, ``ipopt_mu_init``; ``ipopt_extra``: further (option, value) pairs.
+    ``ipopt_max_iter``, ``ipopt_mu_init``, ``ipopt_mu_strategy``; ``ipopt_extra``: further (option, value) pairs.
 
     Pregrasp: the first of ``pregrasp_tries`` (joint opening toward the open posture, rad;
     wrist back-off along −palm normal, m) that is free of the object, else the least penetrating.
@@ -78,6 +78,7 @@ class RefineConfig:
     ipopt_constr_viol_tol: float = 1.0e-6
     ipopt_max_iter: int = 60
     ipopt_mu_init: float = 0.01
+    ipopt_mu_strategy: str = "adaptive"
     ipopt_extra: tuple[tuple[str, object], ...] = ()
 
     def __post_init__(self):
@@ -100,6 +101,8 @@ class RefineConfig:
                 raise InvalidConfig(f"{name} must be >= 1")
         if self.touch_links not in ("finger", "pad"):
             raise InvalidConfig(f"touch_links must be 'finger' or 'pad'; got {self.touch_links!r}")
+        if self.ipopt_mu_strategy not in ("adaptive", "monotone"):
+            raise InvalidConfig("ipopt_mu_strategy must be 'adaptive' or 'monotone'")
         if self.self_slots < 0:
             raise InvalidConfig("self_slots must be >= 0")
 

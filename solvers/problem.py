@@ -224,6 +224,7 @@ class RefineProblem:
             "ipopt.mumps_scaling": 0,
             "ipopt.warm_start_init_point": "yes",
             "ipopt.mu_init": cfg.ipopt_mu_init,
+            "ipopt.mu_strategy": cfg.ipopt_mu_strategy,
         }
         opts.update({f"ipopt.{k}": v for k, v in cfg.ipopt_extra})
         self.solver = ca.nlpsol("refine", "ipopt", {"x": xs, "p": p, "f": f_s, "g": g_s}, opts)
