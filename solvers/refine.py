@@ -25,7 +25,7 @@ from optigrasp.grasps import GraspSet
 from optigrasp.provenance import provenance
 
 from optigrasp.solvers.config import RefineConfig
-from optigrasp.solvers.linearize import ExactCheck, GraspState, Linearizer, state_from_grasp
+from optigrasp.solvers.linearize import GraspState, Linearizer, state_from_grasp
 from optigrasp.solvers.problem import RefineProblem
 
 __all__ = ["RefineResult", "Refiner", "refine", "STATUSES", "IPOPT_OK"]

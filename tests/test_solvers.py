@@ -10,7 +10,7 @@ import trimesh
 from optigrasp import GraspSet
 from optigrasp.errors import InvalidConfig
 from optigrasp.geometry import ObjectGeometry
-from optigrasp.rotations import quat_to_matrix, rotvec_to_matrix, matrix_to_quat
+from optigrasp.rotations import rotvec_to_matrix, matrix_to_quat
 from optigrasp.solvers.config import RefineConfig
 from optigrasp.solvers.linearize import GraspState, state_from_grasp
 from optigrasp.solvers.problem import RefineProblem
