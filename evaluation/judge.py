@@ -37,7 +37,7 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from optigrasp.collision import signed_distance
+from optigrasp.collision import IDENTITY, signed_distance
 from optigrasp.errors import InvalidConfig, InvalidGrasp
 from optigrasp.grasps import GraspSet, atomic_write_npz
 from optigrasp.provenance import provenance
@@ -357,7 +357,7 @@ class Judge:
             for piece in self.obj.pieces:
                 if np.any(c + reach < piece.vertices.min(0)) or np.any(c - reach > piece.vertices.max(0)):
                     continue
-                d, *_ = signed_distance(geom.shape, T, piece.shape, np.eye(4))
+                d, *_ = signed_distance(geom.shape, T, piece.shape, IDENTITY)
                 depth = max(depth, -d)
         return depth
 

@@ -16,7 +16,7 @@ from scipy.spatial import ConvexHull
 from optigrasp.errors import UnsupportedHandModel
 from optigrasp.rotations import quat_to_matrix
 
-__all__ = ["HandGeom", "hand_geoms", "coal_convex", "coal_transform", "signed_distance"]
+__all__ = ["HandGeom", "hand_geoms", "coal_convex", "coal_transform", "signed_distance", "IDENTITY"]
 
 _GT = mujoco.mjtGeom
 _REQUESTS: dict[float, coal.DistanceRequest] = {}  # read-only after creation, one per tolerance
@@ -66,13 +66,19 @@ def coal_convex(points: np.ndarray) -> coal.ConvexBase:
     return coal.Convex.convexHull(v, False, None)
 
 
-def coal_transform(T: np.ndarray) -> coal.Transform3s:
-    """coal transform of a 4×4 homogeneous matrix."""
+def coal_transform(T) -> coal.Transform3s:
+    """coal transform of a 4×4 homogeneous matrix (a coal transform is returned as it is)."""
+    if isinstance(T, coal.Transform3s):
+        return T
     return coal.Transform3s(np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]))
 
 
-def signed_distance(shape1, T1: np.ndarray, shape2, T2: np.ndarray, tolerance: float = 1e-8):
-    """Signed distance between two coal shapes at 4×4 poses, with witness points and normal.
+IDENTITY = coal.Transform3s()  # the pose of shapes given in the world frame (object pieces)
+
+
+def signed_distance(shape1, T1, shape2, T2, tolerance: float = 1e-8):
+    """Signed distance between two coal shapes at poses (4×4 matrices or coal transforms, e.g.
+    ``IDENTITY``), with witness points and normal.
 
     Returns (distance m, point on 1, point on 2, unit normal from 1 to 2). Negative distance is
     penetration depth; exact (to ``tolerance``, m, of GJK and EPA) for convex shapes: use convex

@@ -46,7 +46,6 @@ __all__ = ["ObjectGeometry", "ConvexPiece", "SurfaceQuery", "MassProperties", "C
 
 log = logging.getLogger(__name__)
 _SIGN_NEIGHBOURS = 8
-_EYE4 = np.eye(4)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -355,14 +354,15 @@ class ObjectGeometry:
         point on the object, unit normal from shape to object, piece index), or
         (inf, None, None, None, -1) when every piece was skipped.
         """
-        from optigrasp.collision import signed_distance
+        from optigrasp.collision import IDENTITY, coal_transform, signed_distance
 
         c = T[:3, 3]
         margin = reach + cutoff
         near = np.flatnonzero(np.all((c >= self._piece_lo - margin) & (c <= self._piece_hi + margin), axis=1))
         best = (np.inf, None, None, None, -1)
+        Tc = coal_transform(T) if len(near) else None
         for k in near:
-            d, p1, p2, n = signed_distance(shape, T, self.pieces[k].shape, _EYE4)
+            d, p1, p2, n = signed_distance(shape, Tc, self.pieces[k].shape, IDENTITY)
             if d < best[0]:
                 best = (d, p1, p2, n, int(k))
         return best
