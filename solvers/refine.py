@@ -114,12 +114,15 @@ class Refiner:
             x, lam_x, lam_g = x_new, sol["lam_x"], sol["lam_g"]
             u = pr.unpack_x(x)
             state = GraspState(prior.t0, prior.R0, u["dt"], u["dw"], hand.clip_joints(u["theta"]))
+            after = None
             if outer >= cfg.max_outer or step < cfg.step_tolerance:
                 # done, unless the exact check still finds penetration and recovery is allowed
-                if outer >= cfg.max_outer_recovery or lin.exact_check(state.wrist_pos, state.wrist_quat, state.theta).penetration <= cfg.epsilon_m:
+                after = lin.exact_check(state.wrist_pos, state.wrist_quat, state.theta)
+                if outer >= cfg.max_outer_recovery or after.penetration <= cfg.epsilon_m:
                     break
         t, q, th = state.wrist_pos, state.wrist_quat, state.theta
-        after = lin.exact_check(t, q, th)
+        if after is None:
+            after = lin.exact_check(t, q, th)
         if after.penetration <= cfg.epsilon_m and (solved_ok or after.contact_energy <= before.contact_energy):
             status = "ok"
         elif after.penetration > cfg.epsilon_m:
