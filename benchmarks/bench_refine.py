@@ -1,6 +1,6 @@
 """Refinement benchmark: speed and quality of the NLP refinement on perturbed grasps.
 
-    python benchmarks/bench_refine.py [--max-grasps K] [--rows default,seed] [--json]
+    python benchmarks/bench_refine.py [--max-grasps K] [--rows default,seed] [--row NAME=JSON] [--json]
 
 Coarse grasps, two sets: (1) the grasps of assets/benchmarks/allegro_validation_grasps (made
 by ``optigrasp datagen`` on 30 validation objects, seed 1; they passed the seed test) and (2)
@@ -49,6 +49,7 @@ def main() -> int:
                         help="also refine DexGraspBench's hand-built reference grasps (perturbed the same way), if present")
     parser.add_argument("--max-grasps", type=int, default=150)
     parser.add_argument("--row", action="append", default=[], help="NAME=JSON of RefineConfig fields")
+    parser.add_argument("--rows", default="default,seed", help="which of the built-in rows to run (comma-separated; '' for none)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
@@ -60,7 +61,12 @@ def main() -> int:
     from optigrasp.solvers.config import RefineConfig
     from optigrasp.solvers.refine import Refiner
 
-    rows_cfg = {"default": RefineConfig(), "seed": RefineConfig(lambda_touch=0.0, lambda_opposition=0.0)}
+    builtin = {"default": RefineConfig(), "seed": RefineConfig(lambda_touch=0.0, lambda_opposition=0.0)}
+    wanted = [r for r in args.rows.split(",") if r]
+    unknown = sorted(set(wanted) - set(builtin))
+    if unknown:
+        parser.error(f"unknown row(s) {', '.join(unknown)}; built-in rows: {', '.join(builtin)}")
+    rows_cfg = {name: builtin[name] for name in wanted}
     for spec in args.row:
         name, js = spec.split("=", 1)
         rows_cfg[name] = RefineConfig(**json.loads(js))

@@ -32,7 +32,8 @@ class RefineConfig:
     within ``activation_m`` of a geom, at its key points (≤ ``max_key_points`` of them); per link the
     ``penetration_slots_per_body`` most critical (key point, plane) rows enter the NLP, kept
     ``solver_margin_m`` inside the limit, each with an elastic slack priced at ``lambda_slack``
-    per metre; self-collision between the ``self_slots`` closest non-adjacent link pairs within
+    per metre; a row whose point already has a plane in the link's slots with a normal within
+    ``plane_dedup_cos`` (cosine) of its own is left out (many small pieces, one surface); self-collision between the ``self_slots`` closest non-adjacent link pairs within
     ``activation_m``, ≥ −``self_epsilon_m``.
 
     Outer loop: at most ``max_outer`` linearizations, continued up to ``max_outer_recovery``
@@ -63,11 +64,12 @@ class RefineConfig:
     activation_m: float = 0.02
     penetration_slots_per_body: int = 3
     max_key_points: int = 12
+    plane_dedup_cos: float = 0.95
     lambda_slack: float = 1.0e4
     self_slots: int = 6
     self_epsilon_m: float = 0.001
     max_outer: int = 2
-    max_outer_recovery: int = 8
+    max_outer_recovery: int = 12
     squeeze_search_rad: float = 0.5
     pregrasp_tries: tuple[tuple[float, float], ...] = ((0.3, 0.0), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
     trust_translation_m: float = 0.02
@@ -103,6 +105,8 @@ class RefineConfig:
             raise InvalidConfig(f"touch_links must be 'finger' or 'pad'; got {self.touch_links!r}")
         if self.ipopt_mu_strategy not in ("adaptive", "monotone"):
             raise InvalidConfig("ipopt_mu_strategy must be 'adaptive' or 'monotone'")
+        if not -1.0 <= self.plane_dedup_cos <= 1.0:
+            raise InvalidConfig(f"plane_dedup_cos must be a cosine in [-1, 1]; got {self.plane_dedup_cos}")
         if self.self_slots < 0:
             raise InvalidConfig("self_slots must be >= 0")
 

@@ -23,7 +23,7 @@ import dataclasses
 import mujoco
 import numpy as np
 
-from optigrasp.collision import signed_distance
+from optigrasp.collision import IDENTITY, coal_transform, signed_distance
 from optigrasp.rotations import matrix_to_quat, quat_to_matrix, rotvec_to_matrix
 
 __all__ = ["GraspState", "Linearizer", "ExactCheck"]
@@ -137,8 +137,9 @@ class Linearizer:
             margin = self.reach[gi] + cutoff
             near = np.flatnonzero(np.all((c >= self.piece_lo - margin) & (c <= self.piece_hi + margin), axis=1))
             rows = []
+            Tc = coal_transform(T) if len(near) else None
             for k in near:
-                d, p1, p2, n = signed_distance(geom.shape, T, self.obj.pieces[k].shape, np.eye(4))
+                d, p1, p2, n = signed_distance(geom.shape, Tc, self.obj.pieces[k].shape, IDENTITY)
                 if d < cutoff:
                     rows.append((d, p1, p2, n))
             rows.sort(key=lambda r: r[0])
@@ -172,9 +173,10 @@ class Linearizer:
             touch[idx[np.argmin(dist[idx])]] = 1.0
 
         C, nb = pr.n_pen, hand.tree.n_bodies
-        # rows (priority, body, point in body frame, normal, offset): per (geom, piece) pair the
-        # coal witness point on the geom first — its row is exact to first order — then the
-        # geom's key points (box corners, capsule ends), which guard against rotations
+        # rows (value, body, point in body frame, normal, offset): per (geom, piece) pair the
+        # separating plane of the piece (coal witness point and normal; the piece lies behind
+        # it) with the geom's witness point — its row is exact to first order — and the geom's
+        # key points (box corners, capsule ends), which guard against rotations; ranked by value
         rows = []
         for gi, pairs in enumerate(self._geom_piece_distances(poses, cfg.activation_m)):
             geom = hand.geoms[gi]
@@ -183,7 +185,7 @@ class Linearizer:
             for d, p1, p2, n in pairs:
                 normal = -n  # from the piece to the geom
                 base = float(normal @ p2)
-                rows.append((d - 1.0, geom.body, Tb[:3, :3].T @ (p1 - Tb[:3, 3]), normal, base))
+                rows.append((d, geom.body, Tb[:3, :3].T @ (p1 - Tb[:3, 3]), normal, base))
                 offset = base + float(pr.key_radius[gi])
                 values = keys_world @ normal - offset
                 for k in range(len(keys_world)):
@@ -194,11 +196,18 @@ class Linearizer:
         free = {}  # body -> its slot indices not yet used
         for c, b in enumerate(pr.pen_slot_body):
             free.setdefault(int(b), []).append(c)
+        chosen: dict = {}  # body -> [(point, normal)] in its slots
         for _, body, point, normal, offset in rows:  # most critical rows first, per link
             slots = free.get(int(body))
-            if slots:
-                c = slots.pop(0)
-                pen_point[c], pen_normal[c], pen_offset[c] = point, normal, offset
+            if not slots:
+                continue
+            # a link touching many small pieces gets nearly parallel planes for the same point (within 0.1 mm);
+            # the first (the strictest here) stands for them, the slots go to other points
+            if any(normal @ n2 > cfg.plane_dedup_cos and np.sum((point - p2) ** 2) < 1e-8 for p2, n2 in chosen.get(int(body), ())):
+                continue
+            c = slots.pop(0)
+            pen_point[c], pen_normal[c], pen_offset[c] = point, normal, offset
+            chosen.setdefault(int(body), []).append((point, normal))
 
         S = pr.n_self
         values = {
