@@ -123,6 +123,7 @@ class HandModel:
             arr.setflags(write=False)
         self.actuators = self._read_actuators()
         self.geoms: list[HandGeom] = hand_geoms(m, self._body_ids)
+        self._geom_in_body = (np.array([g.body for g in self.geoms], dtype=int), np.stack([g.pose_in_body() for g in self.geoms]))
         self._read_metadata()
 
     # ------------------------------------------------------------------ construction
@@ -313,7 +314,8 @@ class HandModel:
     def geom_poses(self, wrist_pos, wrist_quat, joints) -> np.ndarray:
         """(G, 4, 4) object-frame poses of the collision geoms, in the order of ``geoms``."""
         T = self.body_poses(wrist_pos, wrist_quat, joints)
-        return np.stack([T[g.body] @ g.pose_in_body() for g in self.geoms])
+        body, local = self._geom_in_body
+        return T[body] @ local
 
     def casadi_contact_points(self):
         """CasADi Function (wrist_pos, wrist_quat, joints) -> (N, 3) contact candidate points."""

@@ -165,7 +165,7 @@ class Refiner:
                 a = cfg.squeeze_search_rad
             else:
                 lo, hi = 0.0, cfg.squeeze_search_rad
-                for _ in range(8):
+                for _ in range(6):  # 0.5 rad / 64: under 1 mm at a fingertip
                     mid = 0.5 * (lo + hi)
                     lo, hi = (mid, hi) if gap(mid) > 5e-4 else (lo, mid)
                 a = hi
