@@ -1,9 +1,12 @@
 """Refinement of coarse grasps by the explicit NLP (see ``optigrasp.solvers.problem``).
 
 For each grasp: linearize at the current grasp, solve with IPOPT (warm-started, trust region),
-repeat until the step is below ``step_tolerance`` or ``max_outer`` linearizations; then check the
-result with exact distances, not the linear model, and compute a pregrasp that is itself free of
-the object and the squeeze posture.
+repeat until the step is below ``step_tolerance`` or ``max_outer`` linearizations (up to
+``max_outer_recovery`` while the exact check finds penetration); then check the result with
+exact distances, not the linear model, and compute a pregrasp that is itself free of the object
+and the squeeze posture. A last iterate that still penetrates is replaced by the latest earlier
+iterate — or the prior grasp itself — that passes the exact check, if there is one: the
+refinement never returns a penetrating grasp when it has seen a free one.
 
 Status of a refined grasp:
 ``ok`` — IPOPT converged (or reached its acceptable level) and the exact penetration is within
@@ -101,6 +104,7 @@ class Refiner:
         outer = inner = 0
         ipopt_status = "not_run"
         solved_ok = False
+        iterates = [[prior, before]]  # every iterate with its exact check (None: not computed)
         for outer in range(1, max(cfg.max_outer, cfg.max_outer_recovery) + 1):
             p = lin.parameters(state, prior)
             lbx, ubx = pr.x_bounds(x)
@@ -118,11 +122,21 @@ class Refiner:
             if outer >= cfg.max_outer or step < cfg.step_tolerance:
                 # done, unless the exact check still finds penetration and recovery is allowed
                 after = lin.exact_check(state.wrist_pos, state.wrist_quat, state.theta)
-                if outer >= cfg.max_outer_recovery or after.penetration <= cfg.epsilon_m:
-                    break
+            iterates.append([state, after])
+            if after is not None and (outer >= cfg.max_outer_recovery or after.penetration <= cfg.epsilon_m):
+                break
+        if iterates[-1][1] is None:
+            iterates[-1][1] = lin.exact_check(state.wrist_pos, state.wrist_quat, state.theta)
+        # the last iterate, unless it penetrates: then the latest one (or the prior) that does not
+        for item in reversed(iterates):
+            if item[1] is None:
+                item[1] = lin.exact_check(item[0].wrist_pos, item[0].wrist_quat, item[0].theta)
+            if item[1].penetration <= cfg.epsilon_m:
+                state, after = item
+                break
+        else:
+            state, after = iterates[-1]
         t, q, th = state.wrist_pos, state.wrist_quat, state.theta
-        if after is None:
-            after = lin.exact_check(t, q, th)
         if after.penetration <= cfg.epsilon_m and (solved_ok or after.contact_energy <= before.contact_energy):
             status = "ok"
         elif after.penetration > cfg.epsilon_m:

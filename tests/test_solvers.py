@@ -180,6 +180,32 @@ def test_infeasible_start_ends_with_a_failure_status(allegro_problem):
     assert res["after"].penetration > allegro_problem.config.epsilon_m
 
 
+def test_a_free_start_never_ends_penetrating(allegro_problem, box):
+    """When every solve lands inside the object (here: forced 2 cm in), the refinement returns
+    the latest iterate that passed the exact check — the free prior — never the penetrating one."""
+    hand = allegro_problem.hand
+    t, q, th = palm_facing(hand, 0.03, 0.005)
+    ref = Refiner(hand, box, problem=allegro_problem)
+    assert ref.linearizer.exact_check(t, q, th).penetration == 0.0
+
+    class Sinking:  # the problem, but every solve pushes the wrist 2 cm into the box
+        def __getattr__(self, name):
+            return getattr(allegro_problem, name)
+
+        def solve(self, *args, **kwargs):
+            out = allegro_problem.solve(*args, **kwargs)
+            out["x"] = out["x"].copy()
+            out["x"][0] -= 0.02
+            return out
+
+    ref.problem = Sinking()
+    res = ref.refine_one(t, q, th)
+    assert res["outer_iterations"] == allegro_problem.config.max_outer_recovery  # it kept trying
+    assert res["after"].penetration <= allegro_problem.config.epsilon_m
+    assert res["status"] == "ok"
+    np.testing.assert_allclose(res["wrist_pos"], t, atol=1e-12)  # the prior, the only free iterate
+
+
 def test_same_input_same_output(allegro_problem, box):
     hand = allegro_problem.hand
     t, q, th = palm_facing(hand, 0.03, -0.002)
