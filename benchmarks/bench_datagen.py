@@ -1,9 +1,10 @@
 """Dataset generation benchmark: accepted grasps per minute on one core, acceptance per taxonomy.
 
-    python benchmarks/bench_datagen.py [--objects N] [--attempts A] [--json]
+    python benchmarks/bench_datagen.py [--objects N] [--attempts A] [--fc-sample F] [--json]
 
 Runs the annotation procedure (``optigrasp.evaluation.datagen``) for A attempts on each of the
-first N training objects, in one process, and also reports the bundled dataset's counts.
+first N training objects, in one process, and also reports the bundled dataset's counts and how
+many of a sample of its grasps (accepted by the seed's test) pass the fc test.
 """
 
 import os
@@ -26,6 +27,7 @@ def main() -> int:
     parser.add_argument("--objects", type=int, default=6)
     parser.add_argument("--attempts", type=int, default=80)
     parser.add_argument("--hand", default="allegro")
+    parser.add_argument("--fc-sample", type=int, default=6, help="judge the first F grasps of every 8th object of the bundled dataset with the fc test (0: skip)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     from optigrasp import load_hand
@@ -63,6 +65,16 @@ def main() -> int:
     if (bundled / "index.json").is_file():
         info = GraspDataset(bundled).validate()
         out["bundled"] = {k: info[k] for k in ("grasps", "objects", "attempts", "acceptance_rate", "per_taxonomy")}
+        if args.fc_sample > 0:  # how many of the accepted grasps also pass DexGraspBench's force test
+            ds = GraspDataset(bundled)
+            passed = []
+            for name in ds.objects[::8]:
+                shards = [ds.load_shard(name, k) for k in ds.shard_indices(name)]
+                grasps = [s.grasps for s in shards if len(s.grasps)]
+                if grasps:
+                    g = grasps[0].subset(slice(0, args.fc_sample))
+                    passed += Judge(hand, load_object(name))(g).success.tolist()
+            out["bundled"]["fc_sample"] = {"grasps": len(passed), "fc_success_rate": float(np.mean(passed)) if passed else 0.0}
     if args.json:
         print(json.dumps(out))
         return 0
@@ -73,6 +85,8 @@ def main() -> int:
     if "bundled" in out:
         b = out["bundled"]
         print(f"bundled dataset: {b['grasps']} grasps on {b['objects']} objects, acceptance {100 * b['acceptance_rate']:.1f} %; per taxonomy {b['per_taxonomy']}")
+        if "fc_sample" in b:
+            print(f"  of a sample of {b['fc_sample']['grasps']} of its grasps, {100 * b['fc_sample']['fc_success_rate']:.1f} % pass the fc test (PROTOCOL.md §1)")
     print(f"commit {out['provenance']['commit']}")
     return 0
 
