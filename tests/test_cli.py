@@ -36,3 +36,13 @@ def test_unknown_hand_is_one_line():
 def test_hands_list():
     r = run("hands", "list")
     assert r.returncode == 0 and r.stdout.split() == ["allegro", "leap", "shadow"]
+
+
+def test_output_into_a_closed_pipe_is_not_an_error():
+    """`optigrasp objects list | head -1`: the reader goes away before the output is written."""
+    proc = subprocess.Popen([sys.executable, "-c", "import sys; from optigrasp.cli import main; sys.exit(main(['objects', 'list']))"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # nobody reads: the first write fails with EPIPE
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err.decode()
+    assert b"Traceback" not in err
