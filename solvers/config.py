@@ -33,7 +33,8 @@ class RefineConfig:
     ``penetration_slots_per_body`` most critical (key point, plane) rows enter the NLP, kept
     ``solver_margin_m`` inside the limit, each with an elastic slack priced at ``lambda_slack``
     per metre; a row whose point already has a plane in the link's slots with a normal within
-    ``plane_dedup_cos`` (cosine) of its own is left out (many small pieces, one surface); self-collision between the ``self_slots`` closest non-adjacent link pairs within
+    ``plane_dedup_cos`` (cosine) of its own is left out (many small pieces, one surface);
+    self-collision between the ``self_slots`` closest non-adjacent link pairs within
     ``activation_m``, ≥ −``self_epsilon_m``.
 
     Outer loop: at most ``max_outer`` linearizations, continued up to ``max_outer_recovery``

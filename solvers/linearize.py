@@ -201,8 +201,8 @@ class Linearizer:
             slots = free.get(int(body))
             if not slots:
                 continue
-            # a link touching many small pieces gets nearly parallel planes for the same point (within 0.1 mm);
-            # the first (the strictest here) stands for them, the slots go to other points
+            # a link touching many small pieces gets nearly parallel planes for the same point
+            # (within 0.1 mm): the first, the strictest here, stands for them all
             if any(normal @ n2 > cfg.plane_dedup_cos and np.sum((point - p2) ** 2) < 1e-8 for p2, n2 in chosen.get(int(body), ())):
                 continue
             c = slots.pop(0)

@@ -125,8 +125,6 @@ class Refiner:
             iterates.append([state, after])
             if after is not None and (outer >= cfg.max_outer_recovery or after.penetration <= cfg.epsilon_m):
                 break
-        if iterates[-1][1] is None:
-            iterates[-1][1] = lin.exact_check(state.wrist_pos, state.wrist_quat, state.theta)
         # the last iterate, unless it penetrates: then the latest one (or the prior) that does not
         for item in reversed(iterates):
             if item[1] is None:
