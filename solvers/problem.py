@@ -125,11 +125,8 @@ class RefineProblem:
         # contact candidates and their linearized distances
         sp = ca.reshape(P["surface_point"], 3, N).T
         sn = ca.reshape(P["surface_normal"], 3, N).T
-        d = []
-        for i in range(N):
-            pi = world(int(cand.body[i]), ca.DM(cand.pos[i]))
-            d.append(ca.dot(sn[i, :].T, pi - sp[i, :].T))
-        d = ca.vertcat(*d)
+        pts = [world(int(cand.body[i]), ca.DM(cand.pos[i])) for i in range(N)]
+        d = ca.vertcat(*[ca.dot(sn[i, :].T, pts[i] - sp[i, :].T) for i in range(N)])
         self._d = d
 
         # objective terms
@@ -144,7 +141,6 @@ class RefineProblem:
         slack = ca.sum1(sig) + ca.sum1(sig_self)
         # opposition: the directions from the object's centre to the touching contacts balance
         # (the force balance of unit normal forces with normals approximated radially)
-        pts = [world(int(cand.body[i]), ca.DM(cand.pos[i])) for i in range(N)]
         oc = P["object_center"]
         balance = sum(P["touch_weight"][i] * (pts[i] - oc) / ca.sqrt(ca.sumsqr(pts[i] - oc) + 1e-6) for i in range(N))
         opposition = ca.sumsqr(balance)
