@@ -46,8 +46,14 @@ class RefineConfig:
     Pregrasp: the first of ``pregrasp_tries`` (joint opening toward the open posture, rad;
     wrist back-off along −palm normal, m) that is free of the object, else the least penetrating.
 
-    Squeeze: each finger's closing joints close until the finger touches the object (searched
-    up to ``squeeze_search_rad``), then by the hand's squeeze delta beyond contact.
+    Squeeze (``squeeze``): each finger's closing joints close until the finger touches the
+    object (searched up to ``squeeze_search_rad``); then ``"balanced"``: joints offset by
+    τ / ``squeeze_kp`` (the protocol's actuator gain), τ the torques of contact forces that
+    balance on the object — each finger pushing ``squeeze_force_n`` along its normals plus
+    whatever of its friction cone (μ ``squeeze_friction``, ``squeeze_cone_edges`` edges) balance
+    needs, contacts being the hand bodies within ``squeeze_contact_gap_m``, least squares
+    regularized by ``squeeze_regularization`` (see ``optigrasp.solvers.squeeze``); or
+    ``"delta"``: closed by the hand's squeeze delta beyond contact.
     """
 
     contact_threshold_m: float = 0.02
@@ -60,8 +66,13 @@ class RefineConfig:
     touch_links: str = "finger"
     touch_gap_m: float = 0.004
     lambda_opposition: float = 10.0
+    lambda_wrench: float = 0.0
+    wrench_force_n: float = 2.0
+    wrench_friction: float = 0.5
+    wrench_active_m: float = 0.02
     epsilon_m: float = 0.001
     solver_margin_m: float = 0.0005
+    grasp_clearance_m: float = 0.0005
     activation_m: float = 0.02
     penetration_slots_per_body: int = 3
     max_key_points: int = 12
@@ -72,6 +83,13 @@ class RefineConfig:
     max_outer: int = 2
     max_outer_recovery: int = 12
     squeeze_search_rad: float = 0.5
+    squeeze: str = "balanced"
+    squeeze_force_n: float = 2.0
+    squeeze_kp: float = 5.0
+    squeeze_friction: float = 0.5
+    squeeze_cone_edges: int = 8
+    squeeze_contact_gap_m: float = 0.002
+    squeeze_regularization: float = 0.01
     pregrasp_tries: tuple[tuple[float, float], ...] = ((0.3, 0.0), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
     trust_translation_m: float = 0.02
     trust_rotation_rad: float = 0.2
@@ -94,7 +112,7 @@ class RefineConfig:
                      "ipopt_tol", "ipopt_constr_viol_tol"):
             if not getattr(self, name) > 0:
                 raise InvalidConfig(f"{name} must be > 0; got {getattr(self, name)}")
-        for name in ("lambda_ce", "lambda_d", "lambda_touch", "lambda_opposition", "lambda_slack", "solver_margin_m", "self_epsilon_m"):
+        for name in ("lambda_ce", "lambda_d", "lambda_touch", "lambda_opposition", "lambda_wrench", "lambda_slack", "solver_margin_m", "self_epsilon_m"):
             if getattr(self, name) < 0:
                 raise InvalidConfig(f"{name} must be >= 0; got {getattr(self, name)}")
         if self.solver_margin_m >= self.epsilon_m:
@@ -104,6 +122,18 @@ class RefineConfig:
                 raise InvalidConfig(f"{name} must be >= 1")
         if self.touch_links not in ("finger", "pad"):
             raise InvalidConfig(f"touch_links must be 'finger' or 'pad'; got {self.touch_links!r}")
+        if self.grasp_clearance_m < 0:
+            raise InvalidConfig(f"grasp_clearance_m must be >= 0; got {self.grasp_clearance_m}")
+        for name in ("wrench_force_n", "wrench_friction", "wrench_active_m"):
+            if not getattr(self, name) > 0:
+                raise InvalidConfig(f"{name} must be > 0; got {getattr(self, name)}")
+        if self.squeeze not in ("balanced", "delta"):
+            raise InvalidConfig(f"squeeze must be 'balanced' or 'delta'; got {self.squeeze!r}")
+        for name in ("squeeze_force_n", "squeeze_kp", "squeeze_friction", "squeeze_contact_gap_m", "squeeze_regularization"):
+            if not getattr(self, name) > 0:
+                raise InvalidConfig(f"{name} must be > 0; got {getattr(self, name)}")
+        if int(self.squeeze_cone_edges) < 3:
+            raise InvalidConfig("squeeze_cone_edges must be >= 3")
         if self.ipopt_mu_strategy not in ("adaptive", "monotone"):
             raise InvalidConfig("ipopt_mu_strategy must be 'adaptive' or 'monotone'")
         if not -1.0 <= self.plane_dedup_cos <= 1.0:

@@ -103,6 +103,14 @@ def self_collision_pairs(hand) -> list[tuple[int, int]]:
     return pairs
 
 
+def tangents(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors completing ``normal`` to an orthonormal frame."""
+    a = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    t1 = np.cross(normal, a)
+    t1 /= np.linalg.norm(t1)
+    return t1, np.cross(normal, t1)
+
+
 class Linearizer:
     """Computes the parameter vector of a RefineProblem at a grasp, for one object."""
 
@@ -209,8 +217,23 @@ class Linearizer:
             pen_point[c], pen_normal[c], pen_offset[c] = point, normal, offset
             chosen.setdefault(int(body), []).append((point, normal))
 
+        # wrench term: per finger its touch point (the candidate nearest the surface), that
+        # point's surface normal and tangents; active when within ``wrench_active_m``
+        F = pr.n_fingers
+        sel, fnorm = np.zeros((F, len(hand.contact_candidates))), np.tile([0.0, 0.0, 1.0], (F, 1))
+        t1, t2, active = np.tile([1.0, 0.0, 0.0], (F, 1)), np.tile([0.0, 1.0, 0.0], (F, 1)), np.zeros(F)
+        for k, idx in enumerate(self.pad_points):
+            i = idx[np.argmin(dist[idx])]
+            sel[k, i] = 1.0
+            fnorm[k] = query.normal[i]
+            t1[k], t2[k] = tangents(query.normal[i])
+            active[k] = float(dist[i] < cfg.wrench_active_m)
+        on = active > 0
+        radius = float(np.mean(np.linalg.norm(points[np.argmax(sel[on], axis=1)] - self.center, axis=1))) if on.any() else 0.05
         S = pr.n_self
         values = {
+            "finger_select": sel, "finger_normal": fnorm, "finger_t1": t1, "finger_t2": t2, "finger_active": active,
+            "torque_radius": max(radius, 0.01),
             "t0": prior.t0, "R0": prior.R0, "theta0": prior.theta,
             "surface_point": query.nearest, "surface_normal": query.normal, "touch_weight": touch,
             "object_center": self.center,

@@ -87,7 +87,8 @@ class RefineProblem:
         N, G, C, S = len(cand), len(hand.geoms), len(self.pen_slot_body), cfg.self_slots
         if N == 0:
             raise InvalidConfig(f"hand {hand.name!r} has no contact candidate points")
-        self.n_joints, self.n_contacts, self.n_geoms, self.n_pen, self.n_self = n, N, G, C, S
+        F = len(hand.fingers)
+        self.n_joints, self.n_contacts, self.n_geoms, self.n_pen, self.n_self, self.n_fingers = n, N, G, C, S, F
 
         # key points of every geom, in its body frame (a subsample of the hull for mesh geoms)
         self.key_points, self.key_radius = [], np.array([g.radius for g in hand.geoms])
@@ -104,15 +105,18 @@ class RefineProblem:
                 ("pen_point", (C, 3)), ("pen_normal", (C, 3)), ("pen_offset", (C,)),
                 ("self_body_a", (S, nb)), ("self_point_a", (S, 3)), ("self_body_b", (S, nb)), ("self_point_b", (S, 3)),
                 ("self_normal", (S, 3)), ("self_active", (S,)),
+                ("finger_select", (F, N)), ("finger_normal", (F, 3)), ("finger_t1", (F, 3)), ("finger_t2", (F, 3)),
+                ("finger_active", (F,)), ("torque_radius", (1,)),
             ]
         )
-        self.nx = 6 + n + N + C + S
+        self.nx = 6 + n + N + C + S + 2 * F
         x = ca.SX.sym("x", self.nx)
         p = ca.SX.sym("p", self.layout.size)
         P = {name: p[sl] for name, (sl, _) in self.layout.blocks.items()}
         dt, dw, th = x[0:3], x[3:6], x[6 : 6 + n]
         s_ce, sig = x[6 + n : 6 + n + N], x[6 + n + N : 6 + n + N + C]
-        sig_self = x[6 + n + N + C :]
+        sig_self = x[6 + n + N + C : 6 + n + N + C + S]
+        friction = x[6 + n + N + C + S :]  # per finger: tangential force components (α, β)
         R0 = ca.reshape(P["R0"], 3, 3).T  # the layout stores R0 row-major
         R = R0 @ rotvec_matrix(dw)
         t = P["t0"] + dt
@@ -144,7 +148,22 @@ class RefineProblem:
         oc = P["object_center"]
         balance = sum(P["touch_weight"][i] * (pts[i] - oc) / ca.sqrt(ca.sumsqr(pts[i] - oc) + 1e-6) for i in range(N))
         opposition = ca.sumsqr(balance)
-        f = cfg.lambda_ce * energy + cfg.lambda_touch * touch + cfg.lambda_d * proximity + cfg.lambda_slack * slack + cfg.lambda_opposition * opposition
+        # wrench: each active finger pushes at its touch point with f_min along the inward
+        # normal plus a tangential force in its friction cone (bounds on α, β); the net force
+        # and torque (about the object's centre, divided by the contact radius) should vanish
+        sel = ca.reshape(P["finger_select"], N, F).T
+        fn = ca.reshape(P["finger_normal"], 3, F).T
+        ft1 = ca.reshape(P["finger_t1"], 3, F).T
+        ft2 = ca.reshape(P["finger_t2"], 3, F).T
+        net_f, net_tau = ca.SX.zeros(3, 1), ca.SX.zeros(3, 1)
+        for k in range(F):
+            pk = sum(sel[k, i] * pts[i] for i in range(N))
+            fk = P["finger_active"][k] * (-cfg.wrench_force_n * fn[k, :].T + friction[2 * k] * ft1[k, :].T + friction[2 * k + 1] * ft2[k, :].T)
+            net_f += fk
+            net_tau += ca.cross(pk - oc, fk)
+        wrench = (ca.sumsqr(net_f) + ca.sumsqr(net_tau) / P["torque_radius"] ** 2) / cfg.wrench_force_n**2
+        f = (cfg.lambda_ce * energy + cfg.lambda_touch * touch + cfg.lambda_d * proximity + cfg.lambda_slack * slack
+             + cfg.lambda_opposition * opposition + cfg.lambda_wrench * wrench)
 
         # constraints: contact-energy slacks, penetration planes, self collision, couplings
         g_ce = s_ce - d  # >= -T
@@ -173,7 +192,7 @@ class RefineProblem:
         parts, lbg, ubg = [], [], []
         for name, rows, lo, hi in (
             ("contact_energy", [g_ce], -cfg.contact_threshold_m, np.inf),
-            ("penetration", g_pen, -cfg.epsilon_m + cfg.solver_margin_m, np.inf),
+            ("penetration", g_pen, max(-cfg.epsilon_m + cfg.solver_margin_m, cfg.grasp_clearance_m), np.inf),
             ("self_collision", g_self, 0.0, np.inf),
             ("coupling", g_couple, 0.0, 0.0),
         ):
@@ -196,6 +215,7 @@ class RefineProblem:
             "proximity": ca.Function("proximity", [x, p], [proximity]),
             "slack": ca.Function("slack", [x, p], [slack]),
             "opposition": ca.Function("opposition", [x, p], [opposition]),
+            "wrench": ca.Function("wrench", [x, p], [wrench]),
             "objective": ca.Function("objective", [x, p], [f]),
             "constraints": ca.Function("constraints", [x, p], [g]),
         }
@@ -205,7 +225,7 @@ class RefineProblem:
         # IPOPT works on scaled variables of magnitude ~1: δt in cm, δω in 0.1 rad, θ in rad,
         # contact slacks in cm, elastic slacks in mm (unscaled, its bound push alone would put
         # 1e-2 m into every elastic slack and dominate the objective)
-        self.x_scale = np.concatenate([np.full(3, 0.01), np.full(3, 0.1), np.ones(n), np.full(N, 0.01), np.full(C + S, 0.001)])
+        self.x_scale = np.concatenate([np.full(3, 0.01), np.full(3, 0.1), np.ones(n), np.full(N, 0.01), np.full(C + S, 0.001), np.full(2 * F, cfg.wrench_force_n)])
         xs = ca.SX.sym("xs", self.nx)
         x_phys = ca.DM(self.x_scale) * xs
         f_s = self.terms["objective"](x_phys, p)
@@ -233,7 +253,8 @@ class RefineProblem:
         return {
             "dt": x[0:3], "dw": x[3:6], "theta": x[6 : 6 + n],
             "contact_slack": x[6 + n : 6 + n + N], "penetration_slack": x[6 + n + N : 6 + n + N + self.n_pen],
-            "self_slack": x[6 + n + N + self.n_pen :],
+            "self_slack": x[6 + n + N + self.n_pen : 6 + n + N + self.n_pen + self.n_self],
+            "friction": x[6 + n + N + self.n_pen + self.n_self :],
         }
 
     def feasible_slacks(self, x: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -246,7 +267,7 @@ class RefineProblem:
         ce, pen, slf = self.rows["contact_energy"], self.rows["penetration"], self.rows["self_collision"]
         x[6 + n : 6 + n + N] = short[ce] + 1e-4
         x[6 + n + N : 6 + n + N + C] = short[pen] + 1e-5
-        x[6 + n + N + C :] = short[slf] + 1e-5
+        x[6 + n + N + C : 6 + n + N + C + self.n_self] = short[slf] + 1e-5
         return x
 
     def x_bounds(self, x_center: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -260,6 +281,9 @@ class RefineProblem:
         lo[3:6], hi[3:6] = c["dw"] - cfg.trust_rotation_rad, c["dw"] + cfg.trust_rotation_rad
         lo[6 : 6 + n] = np.maximum(hand.joint_lower, c["theta"] - cfg.trust_joint_rad)
         hi[6 : 6 + n] = np.minimum(hand.joint_upper, c["theta"] + cfg.trust_joint_rad)
+        # friction pyramid inscribed in the cone of μ
+        fmax = cfg.wrench_friction * cfg.wrench_force_n / np.sqrt(2.0)
+        lo[self.nx - 2 * self.n_fingers :], hi[self.nx - 2 * self.n_fingers :] = -fmax, fmax
         return lo, hi
 
     def solve(self, x0, p, lbx, ubx, lam_x0=None, lam_g0=None) -> dict:

@@ -30,6 +30,7 @@ from optigrasp.provenance import provenance
 from optigrasp.solvers.config import RefineConfig
 from optigrasp.solvers.linearize import GraspState, Linearizer, state_from_grasp
 from optigrasp.solvers.problem import RefineProblem
+from optigrasp.solvers.squeeze import balanced_squeeze
 
 __all__ = ["RefineResult", "Refiner", "refine", "STATUSES", "IPOPT_OK"]
 
@@ -151,38 +152,54 @@ class Refiner:
         }
 
     def squeeze(self, t, q, th) -> np.ndarray:
-        """Squeeze posture: each finger closes until it touches, then by the hand's squeeze delta.
+        """Squeeze posture (``config.squeeze``).
 
-        A finger already touching gets the delta alone; one that does not touch within
-        ``squeeze_search_rad`` of closing gets the search range plus the delta.
+        Every finger first closes until it touches (searched up to ``squeeze_search_rad``).
+        ``"balanced"``: then the joints are offset by τ / k_p, τ the torques of grip forces that
+        balance on the object (``optigrasp.solvers.squeeze``); a finger that touches nothing
+        stays as it is. ``"delta"`` (and ``"balanced"`` when no finger touches): each finger
+        closes by the hand's squeeze delta beyond contact; one that does not touch within the
+        search range gets the range plus the delta.
         """
-        hand, lin, cfg = self.hand, self.linearizer, self.config
+        hand, cfg = self.hand, self.config
         closing = hand.closing
-        out = np.array(th, dtype=float)
+        contact = np.array(th, dtype=float)
+        delta = np.array(th, dtype=float)
         for finger in hand.fingers:
             idx = [j for j in finger.joints if closing[j] != 0]
             if not idx:
                 continue
+            a, touches = self._closure_to_contact(t, q, th, finger, idx)
+            delta[idx] = np.asarray(th)[idx] + (a + hand.squeeze_delta) * closing[idx]
+            if touches:
+                contact[idx] = np.asarray(th)[idx] + a * closing[idx]
+        if cfg.squeeze == "balanced":
+            out, _ = balanced_squeeze(hand, self.obj, t, q, hand.clip_joints(contact), self.linearizer.reach, cfg, self.linearizer.center)
+            if out is not None:
+                return out
+        return hand.clip_joints(delta)
 
-            def gap(a):
-                trial = np.array(th, dtype=float)
-                trial[idx] += a * closing[idx]
-                trial = hand.clip_joints(trial)
-                poses = hand.geom_poses(t, q, trial)
-                return min((self.obj.shape_distance(hand.geoms[g].shape, poses[g], lin.reach[g], 0.02)[0] for g in finger.geoms), default=np.inf)
+    def _closure_to_contact(self, t, q, th, finger, idx) -> tuple[float, bool]:
+        """Closing angle at which ``finger`` comes within 0.5 mm of the object, and whether it does."""
+        hand, lin, cfg = self.hand, self.linearizer, self.config
+        closing = hand.closing
 
-            if gap(0.0) <= 5e-4:
-                a = 0.0
-            elif gap(cfg.squeeze_search_rad) > 5e-4:
-                a = cfg.squeeze_search_rad
-            else:
-                lo, hi = 0.0, cfg.squeeze_search_rad
-                for _ in range(6):  # 0.5 rad / 64: under 1 mm at a fingertip
-                    mid = 0.5 * (lo + hi)
-                    lo, hi = (mid, hi) if gap(mid) > 5e-4 else (lo, mid)
-                a = hi
-            out[idx] = np.asarray(th)[idx] + (a + hand.squeeze_delta) * closing[idx]
-        return hand.clip_joints(out)
+        def gap(a):
+            trial = np.array(th, dtype=float)
+            trial[idx] += a * closing[idx]
+            trial = hand.clip_joints(trial)
+            poses = hand.geom_poses(t, q, trial)
+            return min((self.obj.shape_distance(hand.geoms[g].shape, poses[g], lin.reach[g], 0.02)[0] for g in finger.geoms), default=np.inf)
+
+        if gap(0.0) <= 5e-4:
+            return 0.0, True
+        if gap(cfg.squeeze_search_rad) > 5e-4:
+            return cfg.squeeze_search_rad, False
+        lo, hi = 0.0, cfg.squeeze_search_rad
+        for _ in range(6):  # 0.5 rad / 64: under 1 mm at a fingertip
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if gap(mid) > 5e-4 else (lo, mid)
+        return hi, True
 
     def pregrasp(self, t, q, th):
         """The first pregrasp candidate free of the object (else the least penetrating).

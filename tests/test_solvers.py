@@ -67,7 +67,7 @@ def linearized(allegro_problem, box):
     return ref, state, p, x
 
 
-@pytest.mark.parametrize("term", ["contact_energy", "contact_distance", "touch", "proximity", "slack", "opposition", "objective", "constraints"])
+@pytest.mark.parametrize("term", ["contact_energy", "contact_distance", "touch", "proximity", "slack", "opposition", "wrench", "objective", "constraints"])
 def test_term_jacobians_match_finite_differences(allegro_problem, linearized, term):
     _, _, p, x = linearized
     fn, jac = allegro_problem.terms[term], allegro_problem.jacobians[term]
