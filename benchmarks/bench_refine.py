@@ -1,6 +1,6 @@
 """Refinement benchmark: speed and quality of the NLP refinement on perturbed grasps.
 
-    python benchmarks/bench_refine.py [--max-grasps K] [--rows default,seed] [--row NAME=JSON] [--json]
+    python benchmarks/bench_refine.py [--max-grasps K] [--rows default,seed,delta,wrench] [--row NAME=JSON] [--json]
 
 Coarse grasps, two sets: (1) the grasps of assets/benchmarks/allegro_validation_grasps (made
 by ``optigrasp datagen`` on 30 validation objects, seed 1; they passed the seed test) and (2)
@@ -9,10 +9,13 @@ perturbed once (fixed seed) by a wrist translation N(0, 1.5 cm) per axis clipped
 wrist rotation N(0, 8°) per axis and joint noise N(0, 0.1 rad) — seeds within 3 cm of the
 object. Rows: ``unrefined`` (the perturbed seeds as they are), ``default`` (RefineConfig()),
 ``seed`` (DVGG's literal terms: contact energy above 2 cm, proximity, penetration constraints;
-no touch or opposition term), and any RefineConfig JSON given with ``--row NAME=JSON``. Figures per row:
+no touch or opposition term), ``delta`` (the default without the balanced squeeze and the grasp
+clearance: fingers squeeze 10° past contact), ``wrench`` (the wrench term on, the opposition term
+off), and any RefineConfig JSON given with ``--row NAME=JSON``. Figures per row:
 median and 90th-percentile seconds per refined grasp on one core, outer and IPOPT iterations,
 penetration before/after (exact, coal) and at the pregrasp, share of grasps with judged
-penetration ≤ 1 mm at grasp and pregrasp, and judged success (PROTOCOL.md §1, fc setting).
+penetration ≤ 1 mm at grasp and pregrasp, and judged success (PROTOCOL.md §1, fc setting);
+for rows with the balanced squeeze, judged success of the grasps whose grip balances and of the others.
 """
 
 import os
@@ -28,6 +31,7 @@ import time
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+BALANCED = 0.1  # grip residual (net wrench over total normal force) below which a grip counts as balanced
 
 
 def perturbed_seeds(hand, grasps, rng):
@@ -49,7 +53,7 @@ def main() -> int:
                         help="also refine DexGraspBench's hand-built reference grasps (perturbed the same way), if present")
     parser.add_argument("--max-grasps", type=int, default=150)
     parser.add_argument("--row", action="append", default=[], help="NAME=JSON of RefineConfig fields")
-    parser.add_argument("--rows", default="default,seed", help="which of the built-in rows to run (comma-separated; '' for none)")
+    parser.add_argument("--rows", default="default,seed,delta,wrench", help="which of the built-in rows to run (comma-separated; '' for none)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
@@ -61,7 +65,12 @@ def main() -> int:
     from optigrasp.solvers.config import RefineConfig
     from optigrasp.solvers.refine import Refiner
 
-    builtin = {"default": RefineConfig(), "seed": RefineConfig(lambda_touch=0.0, lambda_opposition=0.0)}
+    builtin = {
+        "default": RefineConfig(),
+        "seed": RefineConfig(lambda_touch=0.0, lambda_opposition=0.0),
+        "delta": RefineConfig(squeeze="delta", grasp_clearance_m=0.0),
+        "wrench": RefineConfig(lambda_wrench=10.0, lambda_opposition=0.0),
+    }
     wanted = [r for r in args.rows.split(",") if r]
     unknown = sorted(set(wanted) - set(builtin))
     if unknown:
@@ -99,7 +108,7 @@ def main() -> int:
     t_start = time.perf_counter()
     for set_name, items in sets.items():
         results = {name: {"seconds": [], "outer": [], "inner": [], "pen_before": [], "pen_after": [], "pen_pregrasp": [], "ok": [],
-                          "judged_success": [], "judged_pen_ok": []} for name in ["unrefined", *rows_cfg]}
+                          "judged_success": [], "judged_pen_ok": [], "grip": []} for name in ["unrefined", *rows_cfg]}
         original_success = []
         for obj_name, make_obj, originals, seeds in items:
             obj = make_obj()
@@ -122,6 +131,7 @@ def main() -> int:
                 row["pen_pregrasp"].extend(pre_pen.tolist())
                 row["ok"].extend((res.status == "ok").tolist())
                 row["judged_success"].extend(jr.success.tolist())
+                row["grip"].extend(res.grip_residual.tolist())
                 row["judged_pen_ok"].extend(((jr.penetration_depth_mm <= 1.0) & (pre_pen <= 1e-3)).tolist())
         out_set = {"grasps": sum(len(it[2]) for it in items), "objects": len(items), "original_judged_success": float(np.mean(original_success)), "rows": {}}
         for name, row in results.items():
@@ -135,6 +145,11 @@ def main() -> int:
                     pregrasp_penetration_mm_max=1e3 * float(np.max(row["pen_pregrasp"])),
                     judged_penetration_ok=float(np.mean(row["judged_pen_ok"])), status_ok=float(np.mean(row["ok"])),
                 )
+                grip, succ = np.array(row["grip"]), np.array(row["judged_success"], dtype=bool)
+                bal = grip < BALANCED
+                if np.isfinite(grip).any():
+                    out.update(balanced_share=float(bal.mean()), success_balanced=float(succ[bal].mean()) if bal.any() else None,
+                               success_unbalanced=float(succ[~bal].mean()) if (~bal).any() else None)
             else:
                 out["penetration_mm_max"] = 1e3 * float(np.max(row["pen_after"]))
             out_set["rows"][name] = out
@@ -154,6 +169,11 @@ def main() -> int:
                       f"{o['outer_mean']:6.2f} {o['inner_mean']:6.1f} {o['penetration_before_mm_max']:9.1f}mm {o['penetration_after_mm_max']:8.2f}mm {o['pregrasp_penetration_mm_max']:7.2f}mm")
             else:
                 print(f"  {name:10s} {100 * o['judged_success']:7.1f}%   (penetration up to {o['penetration_mm_max']:.1f} mm)")
+        for name, o in out_set["rows"].items():
+            if "balanced_share" in o:
+                fmt = lambda v: "—" if v is None else f"{100 * v:.1f} %"  # noqa: E731
+                print(f"  {name}: grip balances (residual < {BALANCED}) for {100 * o['balanced_share']:.1f} % of grasps; "
+                      f"judged success {fmt(o['success_balanced'])} of those, {fmt(o['success_unbalanced'])} of the others")
     print(f"commit {summary['provenance']['commit']}; wall {summary['wall_seconds']:.0f} s")
     return 0
 

@@ -47,7 +47,8 @@ class RefineConfig:
     wrist back-off along −palm normal, m) that is free of the object, else the least penetrating.
 
     Squeeze (``squeeze``): each finger's closing joints close until the finger touches the
-    object (searched up to ``squeeze_search_rad``); then ``"balanced"``: joints offset by
+    object (within ``squeeze_touch_m``; searched up to ``squeeze_search_rad`` by
+    ``squeeze_search_steps`` bisections); then ``"balanced"``: joints offset by
     τ / ``squeeze_kp`` (the protocol's actuator gain), τ the torques of contact forces that
     balance on the object — each finger pushing ``squeeze_force_n`` along its normals plus
     whatever of its friction cone (μ ``squeeze_friction``, ``squeeze_cone_edges`` edges) balance
@@ -83,6 +84,8 @@ class RefineConfig:
     max_outer: int = 2
     max_outer_recovery: int = 12
     squeeze_search_rad: float = 0.5
+    squeeze_search_steps: int = 6
+    squeeze_touch_m: float = 0.0005
     squeeze: str = "balanced"
     squeeze_force_n: float = 2.0
     squeeze_kp: float = 5.0
@@ -132,6 +135,10 @@ class RefineConfig:
         for name in ("squeeze_force_n", "squeeze_kp", "squeeze_friction", "squeeze_contact_gap_m", "squeeze_regularization"):
             if not getattr(self, name) > 0:
                 raise InvalidConfig(f"{name} must be > 0; got {getattr(self, name)}")
+        if int(self.squeeze_search_steps) < 1:
+            raise InvalidConfig("squeeze_search_steps must be >= 1")
+        if self.squeeze_touch_m < 0:
+            raise InvalidConfig(f"squeeze_touch_m must be >= 0; got {self.squeeze_touch_m}")
         if int(self.squeeze_cone_edges) < 3:
             raise InvalidConfig("squeeze_cone_edges must be >= 3")
         if self.ipopt_mu_strategy not in ("adaptive", "monotone"):

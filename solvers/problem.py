@@ -1,9 +1,10 @@
 """The refinement NLP of one hand, built once as a parametric CasADi problem.
 
-Decision variables ``x = [δt (3), δω (3), θ (n), s (N), σ (C), σ_self (S)]``: wrist
+Decision variables ``x = [δt (3), δω (3), θ (n), s (N), σ (C), σ_self (S), φ (2F)]``: wrist
 translation offset, wrist rotation offset (R = R₀·exp(δω), a rotation vector, smooth at zero),
-joints, one contact-energy slack per contact candidate and one elastic slack per penetration
-and per self-collision slot.
+joints, one contact-energy slack per contact candidate, one elastic slack per penetration
+and per self-collision slot, and per finger the two tangential components of its contact
+force (the wrench term; bounded by the friction pyramid).
 
 Parameters ``p`` (re-set at every outer iteration, see :mod:`optigrasp.solvers.linearize`):
 the prior grasp (t₀, R₀, θ₀); per contact candidate i its nearest surface point sᵢ and outward
@@ -16,13 +17,17 @@ most critical rows at every linearization (the problem has a fixed size; unused 
 trivially satisfied), which keeps IPOPT's KKT system small.
 
     minimise   λ_CE Σᵢ sᵢ + λ_touch Σᵢ wᵢ ((dᵢ − gap)/σ_d)² + λ_D (‖δt‖²/σ_t² + ‖δω‖²/σ_ω² + ‖θ−θ₀‖²/σ_θ²) + λ_σ (Σ σ + Σ σ_self)
+               + λ_opp ‖Σᵢ wᵢ uᵢ‖² + λ_W (‖Σ_f F_f‖² + ‖Σ_f (p_f − c) × F_f‖²/r²)/f₀²
     subject to sᵢ ≥ dᵢ(x) − T,  sᵢ ≥ 0                           (contact energy, exact slack form)
-               n_cᵀ k_c(x) − b_c + σ_c ≥ −ε + margin               (penetration slots)
+               n_cᵀ k_c(x) − b_c + σ_c ≥ max(−ε + margin, clearance) (penetration slots)
                a_j (n_jᵀ(p_bj(x) − p_aj(x)) + ε_self) + (1 − a_j) + σ_self,j ≥ 0   (self collision)
                θ_f − ratio θ_l = 0                                (coupled joints)
                θ within limits, σ ≥ 0, and a trust region on (δt, δω, θ)
 
-with dᵢ(x) = nᵢᵀ(pᵢ(x) − sᵢ) the linearized distance of contact candidate i to the surface.
+with dᵢ(x) = nᵢᵀ(pᵢ(x) − sᵢ) the linearized distance of contact candidate i to the surface,
+uᵢ the unit direction from the object's centre c to pᵢ(x), and per active finger f its touch
+point p_f(x) with force F_f = −f₀ n_f + φ_f,1 t_f,1 + φ_f,2 t_f,2 (n_f, t_f fixed at the
+linearization, |φ| ≤ μ f₀/√2), r the mean contact radius.
 """
 
 from __future__ import annotations

@@ -44,7 +44,9 @@ class RefineResult:
 
     ``grasps`` is a GraspSet whose ``status`` is this result's ``status``; penetration values are
     exact (coal) depths in m; ``contact_energy`` in m; ``ipopt_status`` IPOPT's last
-    ``return_status``; ``seconds`` the wall time per grasp.
+    ``return_status``; ``seconds`` the wall time per grasp; ``grip_residual`` the net wrench
+    left by the balanced squeeze's forces over their total normal force (0: the grip balances;
+    NaN where the squeeze is not balanced: ``squeeze="delta"`` or no finger touching).
     """
 
     grasps: GraspSet
@@ -60,6 +62,7 @@ class RefineResult:
     ipopt_status: np.ndarray
     seconds: np.ndarray
     config: RefineConfig
+    grip_residual: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.status)
@@ -143,16 +146,21 @@ class Refiner:
         else:
             status = "solver_failed"
         pre, pre_pen = self.pregrasp(t, q, th)
+        squeeze, forces = self.squeeze_with_forces(t, q, th)
         return {
             "wrist_pos": t, "wrist_quat": q, "joints": th,
-            "pregrasp": pre, "squeeze_joints": self.squeeze(t, q, th),
+            "pregrasp": pre, "squeeze_joints": squeeze, "grip_residual": forces.relative_residual if forces is not None else np.nan,
             "status": status, "before": before, "after": after, "pregrasp_penetration": pre_pen,
             "outer_iterations": outer, "inner_iterations": inner, "ipopt_status": ipopt_status,
             "seconds": time.perf_counter() - t_start,
         }
 
     def squeeze(self, t, q, th) -> np.ndarray:
-        """Squeeze posture (``config.squeeze``).
+        """Squeeze joint targets (``config.squeeze``); see :meth:`squeeze_with_forces`."""
+        return self.squeeze_with_forces(t, q, th)[0]
+
+    def squeeze_with_forces(self, t, q, th):
+        """(squeeze joints, GraspForces or None) of the grasp (``config.squeeze``).
 
         Every finger first closes until it touches (searched up to ``squeeze_search_rad``).
         ``"balanced"``: then the joints are offset by τ / k_p, τ the torques of grip forces that
@@ -174,13 +182,13 @@ class Refiner:
             if touches:
                 contact[idx] = np.asarray(th)[idx] + a * closing[idx]
         if cfg.squeeze == "balanced":
-            out, _ = balanced_squeeze(hand, self.obj, t, q, hand.clip_joints(contact), self.linearizer.reach, cfg, self.linearizer.center)
+            out, forces = balanced_squeeze(hand, self.obj, t, q, hand.clip_joints(contact), self.linearizer.reach, cfg, self.linearizer.center)
             if out is not None:
-                return out
-        return hand.clip_joints(delta)
+                return out, forces
+        return hand.clip_joints(delta), None
 
     def _closure_to_contact(self, t, q, th, finger, idx) -> tuple[float, bool]:
-        """Closing angle at which ``finger`` comes within 0.5 mm of the object, and whether it does."""
+        """Closing angle at which ``finger`` comes within ``squeeze_touch_m`` of the object, and whether it does."""
         hand, lin, cfg = self.hand, self.linearizer, self.config
         closing = hand.closing
 
@@ -191,14 +199,15 @@ class Refiner:
             poses = hand.geom_poses(t, q, trial)
             return min((self.obj.shape_distance(hand.geoms[g].shape, poses[g], lin.reach[g], 0.02)[0] for g in finger.geoms), default=np.inf)
 
-        if gap(0.0) <= 5e-4:
+        touch = cfg.squeeze_touch_m
+        if gap(0.0) <= touch:
             return 0.0, True
-        if gap(cfg.squeeze_search_rad) > 5e-4:
+        if gap(cfg.squeeze_search_rad) > touch:
             return cfg.squeeze_search_rad, False
         lo, hi = 0.0, cfg.squeeze_search_rad
-        for _ in range(6):  # 0.5 rad / 64: under 1 mm at a fingertip
+        for _ in range(cfg.squeeze_search_steps):  # 6 steps: 0.5 rad / 64, under 1 mm at a fingertip
             mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if gap(mid) > 5e-4 else (lo, mid)
+            lo, hi = (mid, hi) if gap(mid) > touch else (lo, mid)
         return hi, True
 
     def pregrasp(self, t, q, th):
@@ -279,6 +288,7 @@ def _result(hand, rows: list[dict], config: RefineConfig, meta: dict | None = No
         ipopt_status=arr(lambda r: r["ipopt_status"], str) if k else np.zeros(0, dtype=str),
         seconds=arr(lambda r: r["seconds"]),
         config=config,
+        grip_residual=arr(lambda r: r["grip_residual"]),
     )
 
 

@@ -51,6 +51,12 @@ class GraspForces:
     def residual_norm(self) -> float:
         return float(np.linalg.norm(self.residual))
 
+    @property
+    def relative_residual(self) -> float:
+        """‖net wrench‖ over the sum of the contacts' normal forces (0 when balanced)."""
+        total = float(np.sum(self.forces * self.normals))
+        return self.residual_norm / total if total > 0 else float("inf")
+
 
 def grasp_contacts(hand, obj, wrist_pos, wrist_quat, joints, reach: np.ndarray, contact_gap_m: float):
     """(bodies, finger, points, normals) of the hand bodies within ``contact_gap_m`` of the object."""

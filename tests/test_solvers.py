@@ -77,6 +77,42 @@ def test_term_jacobians_match_finite_differences(allegro_problem, linearized, te
     np.testing.assert_allclose(J, J_fd, atol=1e-5 * scale, rtol=1e-5)
 
 
+def test_wrench_term_is_the_net_wrench_of_the_finger_forces(allegro_problem, linearized):
+    ref, state, p, x = linearized
+    pr, hand = allegro_problem, allegro_problem.hand
+    P = pr.layout.unpack(p)
+    assert P["finger_select"].sum() == pr.n_fingers  # a touch point per finger, active or not
+    P["finger_active"][:] = 1.0  # the open fingers are over 2 cm away: switch them all on
+    p = pr.layout.pack(P)
+    J = np.array(pr.jacobians["wrench"](x, p))
+    J_fd = central_difference(lambda v: np.array(pr.terms["wrench"](v, p)), x)
+    np.testing.assert_allclose(J, J_fd, atol=1e-5 * max(1.0, np.abs(J).max()), rtol=1e-5)
+    assert np.abs(J[0, 6 : 6 + hand.n_joints]).max() > 0  # moving the fingers changes the torque
+    friction = pr.unpack_x(x)["friction"].reshape(-1, 2)
+    pts = hand.contact_points(*_grasp_of(pr, x, P))
+    f0 = pr.config.wrench_force_n
+    net_f, net_tau = np.zeros(3), np.zeros(3)
+    for k in range(pr.n_fingers):
+        F = P["finger_active"][k] * (-f0 * P["finger_normal"][k] + friction[k] @ np.stack([P["finger_t1"][k], P["finger_t2"][k]]))
+        net_f += F
+        net_tau += np.cross(P["finger_select"][k] @ pts - P["object_center"], F)
+    expected = (net_f @ net_f + net_tau @ net_tau / P["torque_radius"][0] ** 2) / f0**2
+    assert float(pr.terms["wrench"](x, p)) == pytest.approx(expected, rel=1e-9)
+    assert float(pr.terms["wrench"](x, p)) > 0
+    # the friction variables are bounded by the pyramid inscribed in the cone
+    lo, hi = pr.x_bounds(x)
+    fmax = pr.config.wrench_friction * f0 / np.sqrt(2)
+    np.testing.assert_allclose(hi[-2 * pr.n_fingers :], fmax)
+    np.testing.assert_allclose(lo[-2 * pr.n_fingers :], -fmax)
+
+
+def _grasp_of(pr, x, P):
+    """(wrist_pos, wrist_quat, joints) of decision vector ``x`` about the prior in ``P``."""
+    u = pr.unpack_x(x)
+    R = P["R0"] @ rotvec_to_matrix(u["dw"])
+    return P["t0"] + u["dt"], matrix_to_quat(R), u["theta"]
+
+
 def test_contact_energy_is_the_exact_hinge_at_the_optimal_slacks(allegro_problem, linearized):
     pr = allegro_problem
     ref, state, p, x = linearized
@@ -239,3 +275,11 @@ def test_bad_config():
         RefineConfig(epsilon_m=0.0005, solver_margin_m=0.001)
     with pytest.raises(InvalidConfig, match="touch_links"):
         RefineConfig(touch_links="palm")
+    with pytest.raises(InvalidConfig, match="squeeze"):
+        RefineConfig(squeeze="tight")
+    with pytest.raises(InvalidConfig, match="squeeze_force_n"):
+        RefineConfig(squeeze_force_n=0.0)
+    with pytest.raises(InvalidConfig, match="grasp_clearance_m"):
+        RefineConfig(grasp_clearance_m=-0.001)
+    with pytest.raises(InvalidConfig, match="squeeze_search_steps"):
+        RefineConfig(squeeze_search_steps=0)

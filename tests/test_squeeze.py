@@ -1,0 +1,109 @@
+"""The balanced squeeze: grip forces in friction cones that balance on the object, and the
+joint offsets that command them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from optigrasp.hands import load_hand
+from optigrasp.solvers.config import RefineConfig
+from optigrasp.solvers.squeeze import balance_forces, balanced_squeeze, cone_edges, point_jacobians
+
+
+def in_cone(f, n, mu):
+    fn = f @ n
+    return fn > 0 and np.linalg.norm(f - fn * n) <= mu * fn + 1e-9
+
+
+def test_opposed_fingers_balance_exactly():
+    n = np.array([[-1.0, 0, 0], [1.0, 0, 0]])  # pushing directions into a sphere at ±x
+    pts = np.array([[0.03, 0, 0], [-0.03, 0, 0]])
+    forces, residual = balance_forces(pts, n, np.array([0, 1]), np.zeros(3), 2.0, 0.5, 8, 1e-3)
+    assert np.linalg.norm(residual) < 1e-6
+    for f, ni in zip(forces, n):
+        assert in_cone(f, ni, 0.5)
+        assert f @ ni >= 2.0 - 1e-9
+
+
+def test_three_fingers_on_a_sphere_balance_and_one_sided_fingers_cannot():
+    ang = np.radians([0.0, 120.0, 240.0])
+    pts = 0.03 * np.stack([np.cos(ang), np.sin(ang), np.zeros(3)], axis=1)
+    n = -pts / 0.03
+    forces, residual = balance_forces(pts, n, np.array([0, 1, 2]), np.zeros(3), 2.0, 0.5, 8, 1e-3)
+    assert np.linalg.norm(residual) < 1e-6
+    assert all(in_cone(f, ni, 0.5) for f, ni in zip(forces, n))
+    # two fingers pushing the same way: nothing in their cones cancels 4 N
+    same = np.array([[-1.0, 0, 0], [-1.0, 0, 0]])
+    _, residual = balance_forces(np.array([[0.03, 0.01, 0], [0.03, -0.01, 0]]), same, np.array([0, 1]), np.zeros(3), 2.0, 0.5, 8, 1e-3)
+    assert np.linalg.norm(residual[:3]) >= 4.0 - 1e-6
+
+
+def test_a_passive_palm_contact_supplies_what_balance_needs():
+    # one finger at +x pushing −x, the palm at −x pushing +x: the palm carries the reaction
+    pts = np.array([[0.03, 0, 0], [-0.03, 0, 0]])
+    n = np.array([[-1.0, 0, 0], [1.0, 0, 0]])
+    forces, residual = balance_forces(pts, n, np.array([0, -1]), np.zeros(3), 2.0, 0.5, 8, 1e-3)
+    assert np.linalg.norm(residual) < 1e-6
+    assert forces[1] @ n[1] == pytest.approx(2.0, abs=1e-6)
+
+
+def test_cone_edges_lie_on_the_cone():
+    n = np.array([0.3, -0.2, 0.9])
+    n /= np.linalg.norm(n)
+    e = cone_edges(n, 0.5, 8)
+    np.testing.assert_allclose(np.linalg.norm(e, axis=1), 1.0)
+    np.testing.assert_allclose(e @ n, 1 / np.sqrt(1 + 0.25))
+
+
+def test_point_jacobians_match_a_small_joint_step():
+    hand = load_hand("allegro")
+    rng = np.random.default_rng(3)
+    t, q = np.zeros(3), np.array([1.0, 0, 0, 0])
+    th = hand.clip_joints(hand.open_posture + 0.5 * hand.closing)
+    body = hand.fingertips[0]
+    T = hand.body_poses(t, q, th)[body]
+    point = T[:3, 3] + T[:3, :3] @ np.array([0.0, 0.0, 0.01])
+    J = point_jacobians(hand, t, q, th, [body], point[None])[0]
+    d = rng.normal(scale=1e-4, size=hand.n_joints)
+    T2 = hand.body_poses(t, q, th + d)[body]
+    moved = T2[:3, 3] + T2[:3, :3] @ np.array([0.0, 0.0, 0.01])
+    assert np.linalg.norm(moved - point - J @ d) < 1e-7
+    others = [j for j in range(hand.n_joints) if j not in next(f for f in hand.fingers if body in f.bodies).joints]
+    assert np.abs(J[:, others]).max() == 0.0
+
+
+def test_squeeze_offsets_command_the_balanced_torques():
+    """θ_squeeze − θ_contact = Jᵀf / k_p, every contact pushes, for a grasp of the benchmark set."""
+    import pathlib
+
+    from optigrasp.dataset import GraspDataset
+    from optigrasp.objects import load_object
+    from optigrasp.solvers.refine import Refiner
+
+    ds = GraspDataset(pathlib.Path(__file__).resolve().parents[1] / "assets" / "benchmarks" / "allegro_validation_grasps")
+    hand = load_hand(ds.hand)
+    name = ds.objects[0]
+    grasps = ds.load_shard(name, ds.shard_indices(name)[0]).grasps
+    obj = load_object(name)
+    ref = Refiner(hand, obj, RefineConfig())
+    t, q, th = grasps.wrist_pos[0], grasps.wrist_quat[0], grasps.joints[0]
+    contact = np.array(th)
+    for finger in hand.fingers:
+        idx = [j for j in finger.joints if hand.closing[j] != 0]
+        a, touches = ref._closure_to_contact(t, q, th, finger, idx)
+        if touches:
+            contact[idx] += a * hand.closing[idx]
+    cfg = ref.config
+    squeeze, forces = balanced_squeeze(hand, obj, t, q, hand.clip_joints(contact), ref.linearizer.reach, cfg, ref.linearizer.center)
+    assert squeeze is not None and np.sum(forces.finger >= 0) >= 2
+    active = forces.finger >= 0
+    J = point_jacobians(hand, t, q, hand.clip_joints(contact), forces.bodies[active], forces.points[active])
+    tau = np.einsum("mij,mi->j", J, forces.forces[active])
+    np.testing.assert_allclose(squeeze, hand.clip_joints(hand.clip_joints(contact) + tau / cfg.squeeze_kp), atol=1e-12)
+    for f, n in zip(forces.forces, forces.normals):
+        assert f @ n >= -1e-9  # every contact pushes (never pulls)
+    for k in set(forces.finger[active].tolist()):
+        sel = forces.finger == k
+        assert np.sum(np.einsum("mi,mi->m", forces.forces[sel], forces.normals[sel])) >= cfg.squeeze_force_n - 1e-6
+    assert np.allclose(ref.squeeze(t, q, th), squeeze)
