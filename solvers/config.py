@@ -55,6 +55,16 @@ class RefineConfig:
     needs, contacts being the hand bodies within ``squeeze_contact_gap_m``, least squares
     regularized by ``squeeze_regularization`` (see ``optigrasp.solvers.squeeze``); or
     ``"delta"``: closed by the hand's squeeze delta beyond contact.
+
+    Clearance: ``grasp_clearance_m`` — the solver keeps the grasp itself this far from the
+    object (the squeeze makes the contact), so that reaching the grasp does not push it.
+
+    Wrench term: ``lambda_wrench`` × the squared net wrench (over ``wrench_force_n``²) of each
+    finger within ``wrench_active_m`` pushing ``wrench_force_n`` along the surface normal at its
+    touch point plus a tangential force (decision variables) in the pyramid of μ
+    ``wrench_friction``. Repair: a grasp whose balanced grip leaves a relative residual ≥
+    ``repair_residual`` (0: never) is solved again from where it ended with ``lambda_wrench`` =
+    ``repair_lambda_wrench`` and no opposition term, and replaced if that grip balances better.
     """
 
     contact_threshold_m: float = 0.02
@@ -84,15 +94,17 @@ class RefineConfig:
     max_outer: int = 2
     max_outer_recovery: int = 12
     squeeze_search_rad: float = 0.5
-    squeeze_search_steps: int = 6
-    squeeze_touch_m: float = 0.0005
+    squeeze_search_steps: int = 10
+    squeeze_touch_m: float = 0.0001
     squeeze: str = "balanced"
-    squeeze_force_n: float = 2.0
+    squeeze_force_n: float = 3.0
     squeeze_kp: float = 5.0
     squeeze_friction: float = 0.5
     squeeze_cone_edges: int = 8
-    squeeze_contact_gap_m: float = 0.002
+    squeeze_contact_gap_m: float = 0.004
     squeeze_regularization: float = 0.01
+    repair_residual: float = 0.1
+    repair_lambda_wrench: float = 100.0
     pregrasp_tries: tuple[tuple[float, float], ...] = ((0.3, 0.0), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
     trust_translation_m: float = 0.02
     trust_rotation_rad: float = 0.2
@@ -135,6 +147,8 @@ class RefineConfig:
         for name in ("squeeze_force_n", "squeeze_kp", "squeeze_friction", "squeeze_contact_gap_m", "squeeze_regularization"):
             if not getattr(self, name) > 0:
                 raise InvalidConfig(f"{name} must be > 0; got {getattr(self, name)}")
+        if self.repair_residual < 0 or self.repair_lambda_wrench < 0:
+            raise InvalidConfig("repair_residual and repair_lambda_wrench must be >= 0")
         if int(self.squeeze_search_steps) < 1:
             raise InvalidConfig("squeeze_search_steps must be >= 1")
         if self.squeeze_touch_m < 0:

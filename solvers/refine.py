@@ -88,27 +88,62 @@ class Refiner:
         self.config = config or RefineConfig()
         self.problem = problem if problem is not None else _problem(hand, self.config)
         self.linearizer = Linearizer(self.problem, obj)
+        self._repair = None  # (problem, linearizer) of the repair solve, built on first use
 
-    def _x(self, state: GraspState) -> np.ndarray:
-        pr = self.problem
+    def _x(self, state: GraspState, problem: RefineProblem | None = None) -> np.ndarray:
+        pr = problem or self.problem
         x = np.zeros(pr.nx)
         x[0:3], x[3:6], x[6 : 6 + pr.n_joints] = state.dt, state.dw, state.theta
         return x
 
     def refine_one(self, wrist_pos, wrist_quat, joints) -> dict:
-        """Refine one grasp; returns the refined grasp and the bookkeeping of the solve."""
+        """Refine one grasp; returns the refined grasp and the bookkeeping of the solve.
+
+        With ``config.repair_residual`` > 0, a grasp whose balanced squeeze leaves a grip
+        residual at or above it is solved once more from where it ended, with the wrench term
+        on (``repair_lambda_wrench``, opposition off); the repaired grasp replaces it if it is
+        fine by the exact check and its grip balances better.
+        """
         t_start = time.perf_counter()
-        hand, cfg, pr, lin = self.hand, self.config, self.problem, self.linearizer
+        hand, cfg, lin = self.hand, self.config, self.linearizer
         theta0 = hand.clip_joints(joints)
         prior = state_from_grasp(wrist_pos, wrist_quat, theta0)
         before = lin.exact_check(prior.wrist_pos, prior.wrist_quat, theta0)
-        state = prior
-        x = self._x(state)
+        best = self._finish(self._solve(self.problem, lin, prior, prior, before), before)
+        if cfg.repair_residual > 0 and best["status"] == "ok" and not best["grip_residual"] < cfg.repair_residual:
+            problem, lin2 = self._repair_problem()
+            state = GraspState(prior.t0, prior.R0, *self._offsets(best))
+            rep = self._finish(self._solve(problem, lin2, prior, state, best["after"]), before)
+            rep["outer_iterations"] += best["outer_iterations"]
+            rep["inner_iterations"] += best["inner_iterations"]
+            if rep["status"] == "ok" and rep["grip_residual"] < best["grip_residual"]:
+                best = rep
+            else:
+                best["outer_iterations"], best["inner_iterations"] = rep["outer_iterations"], rep["inner_iterations"]
+        best["seconds"] = time.perf_counter() - t_start
+        return best
+
+    @staticmethod
+    def _offsets(row: dict):
+        return row["state"].dt, row["state"].dw, row["state"].theta
+
+    def _repair_problem(self):
+        if self._repair is None:
+            cfg = dataclasses.replace(self.config, lambda_wrench=self.config.repair_lambda_wrench, lambda_opposition=0.0)
+            problem = _problem(self.hand, cfg)
+            self._repair = (problem, Linearizer(problem, self.obj))
+        return self._repair
+
+    def _solve(self, pr, lin, prior: GraspState, start: GraspState, start_check) -> dict:
+        """The outer loop from ``start`` (proximity to ``prior``); returns the chosen iterate."""
+        hand, cfg = self.hand, self.config
+        state = start
+        x = self._x(state, pr)
         lam_x = lam_g = None
         outer = inner = 0
         ipopt_status = "not_run"
         solved_ok = False
-        iterates = [[prior, before]]  # every iterate with its exact check (None: not computed)
+        iterates = [[start, start_check]]  # every iterate with its exact check (None: not computed)
         for outer in range(1, max(cfg.max_outer, cfg.max_outer_recovery) + 1):
             p = lin.parameters(state, prior)
             lbx, ubx = pr.x_bounds(x)
@@ -129,7 +164,7 @@ class Refiner:
             iterates.append([state, after])
             if after is not None and (outer >= cfg.max_outer_recovery or after.penetration <= cfg.epsilon_m):
                 break
-        # the last iterate, unless it penetrates: then the latest one (or the prior) that does not
+        # the last iterate, unless it penetrates: then the latest one (or the start) that does not
         for item in reversed(iterates):
             if item[1] is None:
                 item[1] = lin.exact_check(item[0].wrist_pos, item[0].wrist_quat, item[0].theta)
@@ -138,8 +173,15 @@ class Refiner:
                 break
         else:
             state, after = iterates[-1]
+        return {"state": state, "after": after, "outer_iterations": outer, "inner_iterations": inner,
+                "ipopt_status": ipopt_status, "solved_ok": solved_ok}
+
+    def _finish(self, solved: dict, before) -> dict:
+        """Status, pregrasp and squeeze of a solved grasp."""
+        cfg = self.config
+        state, after = solved["state"], solved["after"]
         t, q, th = state.wrist_pos, state.wrist_quat, state.theta
-        if after.penetration <= cfg.epsilon_m and (solved_ok or after.contact_energy <= before.contact_energy):
+        if after.penetration <= cfg.epsilon_m and (solved["solved_ok"] or after.contact_energy <= before.contact_energy):
             status = "ok"
         elif after.penetration > cfg.epsilon_m:
             status = "penetration"
@@ -148,11 +190,9 @@ class Refiner:
         pre, pre_pen = self.pregrasp(t, q, th)
         squeeze, forces = self.squeeze_with_forces(t, q, th)
         return {
-            "wrist_pos": t, "wrist_quat": q, "joints": th,
+            **solved, "wrist_pos": t, "wrist_quat": q, "joints": th,
             "pregrasp": pre, "squeeze_joints": squeeze, "grip_residual": forces.relative_residual if forces is not None else np.nan,
-            "status": status, "before": before, "after": after, "pregrasp_penetration": pre_pen,
-            "outer_iterations": outer, "inner_iterations": inner, "ipopt_status": ipopt_status,
-            "seconds": time.perf_counter() - t_start,
+            "status": status, "before": before, "pregrasp_penetration": pre_pen,
         }
 
     def squeeze(self, t, q, th) -> np.ndarray:
@@ -197,7 +237,9 @@ class Refiner:
             trial[idx] += a * closing[idx]
             trial = hand.clip_joints(trial)
             poses = hand.geom_poses(t, q, trial)
-            return min((self.obj.shape_distance(hand.geoms[g].shape, poses[g], lin.reach[g], 0.02)[0] for g in finger.geoms), default=np.inf)
+            # pieces farther than the touch distance cannot decide the answer: skip them
+            cutoff = cfg.squeeze_touch_m + 1e-4
+            return min((self.obj.shape_distance(hand.geoms[g].shape, poses[g], lin.reach[g], cutoff)[0] for g in finger.geoms), default=np.inf)
 
         touch = cfg.squeeze_touch_m
         if gap(0.0) <= touch:
@@ -205,7 +247,7 @@ class Refiner:
         if gap(cfg.squeeze_search_rad) > touch:
             return cfg.squeeze_search_rad, False
         lo, hi = 0.0, cfg.squeeze_search_rad
-        for _ in range(cfg.squeeze_search_steps):  # 6 steps: 0.5 rad / 64, under 1 mm at a fingertip
+        for _ in range(cfg.squeeze_search_steps):  # 10 steps: 0.5 rad / 1024, 0.05 mm at a fingertip
             mid = 0.5 * (lo + hi)
             lo, hi = (mid, hi) if gap(mid) > touch else (lo, mid)
         return hi, True

@@ -3,6 +3,8 @@ against exact distances, and the behaviours users rely on."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
@@ -221,7 +223,8 @@ def test_a_free_start_never_ends_penetrating(allegro_problem, box):
     the latest iterate that passed the exact check — the free prior — never the penetrating one."""
     hand = allegro_problem.hand
     t, q, th = palm_facing(hand, 0.03, 0.005)
-    ref = Refiner(hand, box, problem=allegro_problem)
+    # no repair solve: it would use its own (not sinking) problem
+    ref = Refiner(hand, box, dataclasses.replace(allegro_problem.config, repair_residual=0.0), problem=allegro_problem)
     assert ref.linearizer.exact_check(t, q, th).penetration == 0.0
 
     class Sinking:  # the problem, but every solve pushes the wrist 2 cm into the box

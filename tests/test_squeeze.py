@@ -107,3 +107,37 @@ def test_squeeze_offsets_command_the_balanced_torques():
         sel = forces.finger == k
         assert np.sum(np.einsum("mi,mi->m", forces.forces[sel], forces.normals[sel])) >= cfg.squeeze_force_n - 1e-6
     assert np.allclose(ref.squeeze(t, q, th), squeeze)
+
+
+
+def test_repair_solve_never_leaves_a_worse_grip():
+    """Grasps whose grip does not balance are solved again with the wrench term; the result
+    balances at least as well, and is a grasp the exact check accepts."""
+    import dataclasses
+    import pathlib
+
+    from optigrasp.dataset import GraspDataset
+    from optigrasp.objects import load_object
+    from optigrasp.solvers.refine import Refiner
+
+    ds = GraspDataset(pathlib.Path(__file__).resolve().parents[1] / "assets" / "benchmarks" / "allegro_validation_grasps")
+    hand = load_hand(ds.hand)
+    name = ds.objects[0]
+    grasps = ds.load_shard(name, ds.shard_indices(name)[0]).grasps
+    obj = load_object(name)
+    cfg = RefineConfig()
+    plain = Refiner(hand, obj, dataclasses.replace(cfg, repair_residual=0.0))
+    repaired = Refiner(hand, obj, cfg)
+    tried = 0
+    for i in range(len(grasps)):
+        a = plain.refine_one(grasps.wrist_pos[i] + [0.0, 0.0, 0.01], grasps.wrist_quat[i], grasps.joints[i])
+        if a["status"] != "ok" or a["grip_residual"] < cfg.repair_residual:
+            continue
+        b = repaired.refine_one(grasps.wrist_pos[i] + [0.0, 0.0, 0.01], grasps.wrist_quat[i], grasps.joints[i])
+        assert b["status"] == "ok"
+        assert b["grip_residual"] <= a["grip_residual"]
+        assert b["outer_iterations"] > a["outer_iterations"]  # the repair ran
+        tried += 1
+        if tried == 2:
+            break
+    assert tried > 0, "no grasp of the set needed a repair"
