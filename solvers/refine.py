@@ -308,7 +308,8 @@ def _result(hand, rows: list[dict], config: RefineConfig, meta: dict | None = No
         pregrasp_wrist_quat=np.array([r["pregrasp"][1] for r in rows]).reshape(k, 4),
         pregrasp_joints=np.array([r["pregrasp"][2] for r in rows]).reshape(k, hand.n_joints),
         squeeze_joints=np.array([r["squeeze_joints"] for r in rows]).reshape(k, hand.n_joints),
-        score=np.array([-r["after"].contact_energy for r in rows]),
+        # ranking: the better the grip balances the higher (−residual); unbalanced squeezes by contact energy
+        score=np.array([-r["grip_residual"] if np.isfinite(r["grip_residual"]) else -10.0 - r["after"].contact_energy for r in rows]),
         status=status,
         meta={**dict(meta or {}), "refinement": {"config": config.to_dict(), "provenance": provenance()}},
     )

@@ -141,3 +141,20 @@ def test_repair_solve_never_leaves_a_worse_grip():
         if tried == 2:
             break
     assert tried > 0, "no grasp of the set needed a repair"
+
+
+def test_refined_grasps_are_ranked_by_how_well_their_grip_balances():
+    import pathlib
+
+    from optigrasp.dataset import GraspDataset
+    from optigrasp.objects import load_object
+    from optigrasp.solvers.refine import refine
+
+    ds = GraspDataset(pathlib.Path(__file__).resolve().parents[1] / "assets" / "benchmarks" / "allegro_validation_grasps")
+    hand = load_hand(ds.hand)
+    name = ds.objects[0]
+    grasps = ds.load_shard(name, ds.shard_indices(name)[0]).grasps.subset(slice(0, 3))
+    res = refine(hand, load_object(name), grasps)
+    finite = np.isfinite(res.grip_residual)
+    assert finite.any()
+    np.testing.assert_allclose(res.grasps.score[finite], -res.grip_residual[finite])
