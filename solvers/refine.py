@@ -110,7 +110,7 @@ class Refiner:
         prior = state_from_grasp(wrist_pos, wrist_quat, theta0)
         before = lin.exact_check(prior.wrist_pos, prior.wrist_quat, theta0)
         best = self._finish(self._solve(self.problem, lin, prior, prior, before), before)
-        if cfg.repair_residual > 0 and best["status"] == "ok" and not best["grip_residual"] < cfg.repair_residual:
+        if cfg.squeeze == "balanced" and cfg.repair_residual > 0 and best["status"] == "ok" and not best["grip_residual"] < cfg.repair_residual:
             problem, lin2 = self._repair_problem()
             state = GraspState(prior.t0, prior.R0, *self._offsets(best))
             rep = self._finish(self._solve(problem, lin2, prior, state, best["after"]), before)
@@ -213,11 +213,7 @@ class Refiner:
         closing = hand.closing
         contact = np.array(th, dtype=float)
         delta = np.array(th, dtype=float)
-        for finger in hand.fingers:
-            idx = [j for j in finger.joints if closing[j] != 0]
-            if not idx:
-                continue
-            a, touches = self._closure_to_contact(t, q, th, finger, idx)
+        for idx, a, touches in self.closures_to_contact(t, q, th):
             delta[idx] = np.asarray(th)[idx] + (a + hand.squeeze_delta) * closing[idx]
             if touches:
                 contact[idx] = np.asarray(th)[idx] + a * closing[idx]
@@ -227,30 +223,47 @@ class Refiner:
                 return out, forces
         return hand.clip_joints(delta), None
 
-    def _closure_to_contact(self, t, q, th, finger, idx) -> tuple[float, bool]:
-        """Closing angle at which ``finger`` comes within ``squeeze_touch_m`` of the object, and whether it does."""
+    def closures_to_contact(self, t, q, th) -> list[tuple[list[int], float, bool]]:
+        """Per finger with closing joints: (those joints, the closing angle at which the finger
+        comes within ``squeeze_touch_m`` of the object, whether it does within the search range).
+
+        Bisection over ``[0, squeeze_search_rad]``, all fingers at once (a finger's geoms move
+        with its own joints only, so one forward kinematics serves every finger's trial).
+        """
         hand, lin, cfg = self.hand, self.linearizer, self.config
         closing = hand.closing
-
-        def gap(a):
-            trial = np.array(th, dtype=float)
-            trial[idx] += a * closing[idx]
-            trial = hand.clip_joints(trial)
-            poses = hand.geom_poses(t, q, trial)
-            # pieces farther than the touch distance cannot decide the answer: skip them
-            cutoff = cfg.squeeze_touch_m + 1e-4
-            return min((self.obj.shape_distance(hand.geoms[g].shape, poses[g], lin.reach[g], cutoff)[0] for g in finger.geoms), default=np.inf)
-
+        fingers = [(f, [j for j in f.joints if closing[j] != 0]) for f in hand.fingers]
+        fingers = [(f, idx) for f, idx in fingers if idx]
         touch = cfg.squeeze_touch_m
-        if gap(0.0) <= touch:
-            return 0.0, True
-        if gap(cfg.squeeze_search_rad) > touch:
-            return cfg.squeeze_search_rad, False
-        lo, hi = 0.0, cfg.squeeze_search_rad
-        for _ in range(cfg.squeeze_search_steps):  # 10 steps: 0.5 rad / 1024, 0.05 mm at a fingertip
+        cutoff = touch + 1e-4  # pieces farther than the touch distance cannot decide the answer
+
+        def gaps(angles, which):
+            trial = np.array(th, dtype=float)
+            for (_, idx), a in zip(fingers, angles):
+                trial[idx] += a * closing[idx]
+            poses = hand.geom_poses(t, q, hand.clip_joints(trial))
+            return [min((self.obj.shape_distance(hand.geoms[g].shape, poses[g], lin.reach[g], cutoff)[0] for g in fingers[k][0].geoms),
+                        default=np.inf) if k in which else np.inf for k in range(len(fingers))]
+
+        everyone = set(range(len(fingers)))
+        at_zero = gaps([0.0] * len(fingers), everyone)
+        at_end = gaps([cfg.squeeze_search_rad] * len(fingers), everyone)
+        lo, hi = np.zeros(len(fingers)), np.full(len(fingers), cfg.squeeze_search_rad)
+        searching = {k for k in everyone if at_zero[k] > touch and at_end[k] <= touch}
+        for _ in range(cfg.squeeze_search_steps if searching else 0):  # 10 steps: 0.5 rad / 1024, 0.05 mm at a fingertip
             mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if gap(mid) > touch else (lo, mid)
-        return hi, True
+            g = gaps(np.where([k in searching for k in range(len(fingers))], mid, 0.0), searching)
+            for k in searching:
+                lo[k], hi[k] = (mid[k], hi[k]) if g[k] > touch else (lo[k], mid[k])
+        out = []
+        for k, (_, idx) in enumerate(fingers):
+            if at_zero[k] <= touch:
+                out.append((idx, 0.0, True))
+            elif k in searching:
+                out.append((idx, float(hi[k]), True))
+            else:
+                out.append((idx, cfg.squeeze_search_rad, False))
+        return out
 
     def pregrasp(self, t, q, th):
         """The first pregrasp candidate free of the object (else the least penetrating).

@@ -89,11 +89,20 @@ def test_squeeze_offsets_command_the_balanced_torques():
     ref = Refiner(hand, obj, RefineConfig())
     t, q, th = grasps.wrist_pos[0], grasps.wrist_quat[0], grasps.joints[0]
     contact = np.array(th)
-    for finger in hand.fingers:
-        idx = [j for j in finger.joints if hand.closing[j] != 0]
-        a, touches = ref._closure_to_contact(t, q, th, finger, idx)
+    for idx, a, touches in ref.closures_to_contact(t, q, th):
         if touches:
             contact[idx] += a * hand.closing[idx]
+        # at the closing angle found the finger touches, and a little less does not
+        trial = np.array(th)
+        trial[idx] += a * hand.closing[idx]
+        finger = next(f for f in hand.fingers if idx[0] in f.joints)
+        poses = hand.geom_poses(t, q, hand.clip_joints(trial))
+        d = min(obj.shape_distance(hand.geoms[g].shape, poses[g], ref.linearizer.reach[g], 0.05)[0] for g in finger.geoms)
+        if touches and a > 0:
+            assert d <= ref.config.squeeze_touch_m
+            trial[idx] -= 2e-3 * hand.closing[idx]
+            poses = hand.geom_poses(t, q, hand.clip_joints(trial))
+            assert min(obj.shape_distance(hand.geoms[g].shape, poses[g], ref.linearizer.reach[g], 0.05)[0] for g in finger.geoms) > ref.config.squeeze_touch_m
     cfg = ref.config
     squeeze, forces = balanced_squeeze(hand, obj, t, q, hand.clip_joints(contact), ref.linearizer.reach, cfg, ref.linearizer.center)
     assert squeeze is not None and np.sum(forces.finger >= 0) >= 2
