@@ -13,8 +13,7 @@ fingers had closed, before any external force). The balanced squeeze chooses the
    body without joints) pushing only as much as balance needs; chosen by bounded least squares
    (``scipy.optimize.lsq_linear``) to make the net wrench on the object as small as possible,
    torques taken about the centre of mass and divided by the mean contact radius;
-3. torques τ = Σ Jᵢᵀ fᵢ (Jᵢ the point Jacobian of contact i, by central differences of the
-   forward kinematics), and θ_squeeze = θ_contact + τ / k_p, clipped to the joint limits.
+3. torques τ = Σ Jᵢᵀ fᵢ (Jᵢ the point Jacobian of contact i from the hinge axes), and θ_squeeze = θ_contact + τ / k_p, clipped to the joint limits.
 
 No torch; numpy and scipy only, so the refinement keeps its dependencies.
 """
@@ -115,24 +114,24 @@ def balance_forces(points, normals, finger, center, finger_force_n: float, mu: f
     return forces, wrench(forces)
 
 
-def point_jacobians(hand, wrist_pos, wrist_quat, joints, bodies, points, h: float = 1e-6) -> np.ndarray:
+def point_jacobians(hand, wrist_pos, wrist_quat, joints, bodies, points) -> np.ndarray:
     """(m, 3, n) derivatives of points fixed in ``bodies`` with respect to the joints.
 
-    Central differences of the forward kinematics (2 n evaluations for all points): exact to
-    ~1e-9 here, and no second kinematics backend to keep in step with the first.
+    Column j of a point p on body b: a_j × (p − o_j) for every hinge j on b's chain, with the
+    hinge's world axis a_j and anchor o_j at the posed configuration (zero elsewhere).
     """
-    bodies = np.asarray(bodies, dtype=int)
-    T = hand.body_poses(wrist_pos, wrist_quat, joints)[bodies]
-    local = np.einsum("mji,mj->mi", T[:, :3, :3], points - T[:, :3, 3])
+    tree = hand.tree
+    T = hand.body_poses(wrist_pos, wrist_quat, joints)
     J = np.zeros((len(bodies), 3, hand.n_joints))
-    for j in range(hand.n_joints):
-        ends = []
-        for s in (h, -h):
-            th = np.array(joints, dtype=float)
-            th[j] += s
-            Tj = hand.body_poses(wrist_pos, wrist_quat, th)[bodies]
-            ends.append(np.einsum("mij,mj->mi", Tj[:, :3, :3], local) + Tj[:, :3, 3])
-        J[:, :, j] = (ends[0] - ends[1]) / (2 * h)
+    for i, (b, p) in enumerate(zip(np.asarray(bodies, dtype=int), np.asarray(points, dtype=float).reshape(-1, 3))):
+        k = int(b)
+        while k >= 0:
+            j = int(tree.joint[k])
+            if j >= 0:
+                axis = T[k, :3, :3] @ tree.joint_axis[j]
+                anchor = T[k, :3, :3] @ tree.joint_anchor[j] + T[k, :3, 3]
+                J[i, :, j] = np.cross(axis, p - anchor)
+            k = int(tree.parent[k])
     return J
 
 
