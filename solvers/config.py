@@ -63,7 +63,8 @@ class RefineConfig:
     finger within ``wrench_active_m`` pushing ``wrench_force_n`` along the surface normal at its
     touch point plus a tangential force (decision variables) in the pyramid of μ
     ``wrench_friction``. Repair: a grasp whose balanced grip leaves a relative residual ≥
-    ``repair_residual`` (0: never) is solved again from where it ended with ``lambda_wrench`` =
+    ``repair_residual`` (0: never) is solved again from where it ended (``repair_max_outer``
+    linearizations) with ``lambda_wrench`` =
     ``repair_lambda_wrench`` and no opposition term, and replaced if that grip balances better.
     """
 
@@ -105,6 +106,7 @@ class RefineConfig:
     squeeze_regularization: float = 0.01
     repair_residual: float = 0.1
     repair_lambda_wrench: float = 100.0
+    repair_max_outer: int = 2
     pregrasp_tries: tuple[tuple[float, float], ...] = ((0.3, 0.0), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
     trust_translation_m: float = 0.02
     trust_rotation_rad: float = 0.2
@@ -132,7 +134,7 @@ class RefineConfig:
                 raise InvalidConfig(f"{name} must be >= 0; got {getattr(self, name)}")
         if self.solver_margin_m >= self.epsilon_m:
             raise InvalidConfig("solver_margin_m must be smaller than epsilon_m")
-        for name in ("penetration_slots_per_body", "max_key_points", "max_outer", "max_outer_recovery", "ipopt_max_iter"):
+        for name in ("penetration_slots_per_body", "max_key_points", "max_outer", "max_outer_recovery", "ipopt_max_iter", "repair_max_outer"):
             if int(getattr(self, name)) < 1:
                 raise InvalidConfig(f"{name} must be >= 1")
         if self.touch_links not in ("finger", "pad"):

@@ -113,7 +113,7 @@ class Refiner:
         if cfg.squeeze == "balanced" and cfg.repair_residual > 0 and best["status"] == "ok" and not best["grip_residual"] < cfg.repair_residual:
             problem, lin2 = self._repair_problem()
             state = GraspState(prior.t0, prior.R0, *self._offsets(best))
-            rep = self._finish(self._solve(problem, lin2, prior, state, best["after"]), before)
+            rep = self._finish(self._solve(problem, lin2, prior, state, best["after"], cfg.repair_max_outer), before)
             rep["outer_iterations"] += best["outer_iterations"]
             rep["inner_iterations"] += best["inner_iterations"]
             if rep["status"] == "ok" and rep["grip_residual"] < best["grip_residual"]:
@@ -134,9 +134,10 @@ class Refiner:
             self._repair = (problem, Linearizer(problem, self.obj))
         return self._repair
 
-    def _solve(self, pr, lin, prior: GraspState, start: GraspState, start_check) -> dict:
+    def _solve(self, pr, lin, prior: GraspState, start: GraspState, start_check, max_outer: int | None = None) -> dict:
         """The outer loop from ``start`` (proximity to ``prior``); returns the chosen iterate."""
         hand, cfg = self.hand, self.config
+        max_outer = cfg.max_outer if max_outer is None else max_outer
         state = start
         x = self._x(state, pr)
         lam_x = lam_g = None
@@ -144,7 +145,7 @@ class Refiner:
         ipopt_status = "not_run"
         solved_ok = False
         iterates = [[start, start_check]]  # every iterate with its exact check (None: not computed)
-        for outer in range(1, max(cfg.max_outer, cfg.max_outer_recovery) + 1):
+        for outer in range(1, max(max_outer, cfg.max_outer_recovery) + 1):
             p = lin.parameters(state, prior)
             lbx, ubx = pr.x_bounds(x)
             x_start = pr.feasible_slacks(np.clip(x, lbx, ubx), p)
@@ -158,7 +159,7 @@ class Refiner:
             u = pr.unpack_x(x)
             state = GraspState(prior.t0, prior.R0, u["dt"], u["dw"], hand.clip_joints(u["theta"]))
             after = None
-            if outer >= cfg.max_outer or step < cfg.step_tolerance:
+            if outer >= max_outer or step < cfg.step_tolerance:
                 # done, unless the exact check still finds penetration and recovery is allowed
                 after = lin.exact_check(state.wrist_pos, state.wrist_quat, state.theta)
             iterates.append([state, after])
