@@ -25,6 +25,7 @@ import numpy as np
 
 from optigrasp.collision import IDENTITY, coal_transform, signed_distance
 from optigrasp.rotations import matrix_to_quat, quat_to_matrix, rotvec_to_matrix
+from optigrasp.solvers.squeeze import tangents
 
 __all__ = ["GraspState", "Linearizer", "ExactCheck"]
 
@@ -101,14 +102,6 @@ def self_collision_pairs(hand) -> list[tuple[int, int]]:
                 continue
             pairs.append((a, b))
     return pairs
-
-
-def tangents(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors completing ``normal`` to an orthonormal frame."""
-    a = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    t1 = np.cross(normal, a)
-    t1 /= np.linalg.norm(t1)
-    return t1, np.cross(normal, t1)
 
 
 class Linearizer:

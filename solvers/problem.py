@@ -4,7 +4,7 @@ Decision variables ``x = [δt (3), δω (3), θ (n), s (N), σ (C), σ_self (S),
 translation offset, wrist rotation offset (R = R₀·exp(δω), a rotation vector, smooth at zero),
 joints, one contact-energy slack per contact candidate, one elastic slack per penetration
 and per self-collision slot, and per finger the two tangential components of its contact
-force (the wrench term; bounded by the friction pyramid).
+force (the wrench term, when ``lambda_wrench`` > 0; bounded by the friction pyramid).
 
 Parameters ``p`` (re-set at every outer iteration, see :mod:`optigrasp.solvers.linearize`):
 the prior grasp (t₀, R₀, θ₀); per contact candidate i its nearest surface point sᵢ and outward
@@ -94,6 +94,9 @@ class RefineProblem:
             raise InvalidConfig(f"hand {hand.name!r} has no contact candidate points")
         F = len(hand.fingers)
         self.n_joints, self.n_contacts, self.n_geoms, self.n_pen, self.n_self, self.n_fingers = n, N, G, C, S, F
+        # the tangential force variables exist only when the wrench term is on
+        W = 2 * F if cfg.lambda_wrench > 0 else 0
+        self.n_friction = W
 
         # key points of every geom, in its body frame (a subsample of the hull for mesh geoms)
         self.key_points, self.key_radius = [], np.array([g.radius for g in hand.geoms])
@@ -114,7 +117,7 @@ class RefineProblem:
                 ("finger_active", (F,)), ("torque_radius", (1,)),
             ]
         )
-        self.nx = 6 + n + N + C + S + 2 * F
+        self.nx = 6 + n + N + C + S + W
         x = ca.SX.sym("x", self.nx)
         p = ca.SX.sym("p", self.layout.size)
         P = {name: p[sl] for name, (sl, _) in self.layout.blocks.items()}
@@ -163,7 +166,10 @@ class RefineProblem:
         net_f, net_tau = ca.SX.zeros(3, 1), ca.SX.zeros(3, 1)
         for k in range(F):
             pk = sum(sel[k, i] * pts[i] for i in range(N))
-            fk = P["finger_active"][k] * (-cfg.wrench_force_n * fn[k, :].T + friction[2 * k] * ft1[k, :].T + friction[2 * k + 1] * ft2[k, :].T)
+            fk = -cfg.wrench_force_n * fn[k, :].T
+            if W:
+                fk += friction[2 * k] * ft1[k, :].T + friction[2 * k + 1] * ft2[k, :].T
+            fk = P["finger_active"][k] * fk
             net_f += fk
             net_tau += ca.cross(pk - oc, fk)
         wrench = (ca.sumsqr(net_f) + ca.sumsqr(net_tau) / P["torque_radius"] ** 2) / cfg.wrench_force_n**2
@@ -230,7 +236,7 @@ class RefineProblem:
         # IPOPT works on scaled variables of magnitude ~1: δt in cm, δω in 0.1 rad, θ in rad,
         # contact slacks in cm, elastic slacks in mm (unscaled, its bound push alone would put
         # 1e-2 m into every elastic slack and dominate the objective)
-        self.x_scale = np.concatenate([np.full(3, 0.01), np.full(3, 0.1), np.ones(n), np.full(N, 0.01), np.full(C + S, 0.001), np.full(2 * F, cfg.wrench_force_n)])
+        self.x_scale = np.concatenate([np.full(3, 0.01), np.full(3, 0.1), np.ones(n), np.full(N, 0.01), np.full(C + S, 0.001), np.full(W, cfg.wrench_force_n)])
         xs = ca.SX.sym("xs", self.nx)
         x_phys = ca.DM(self.x_scale) * xs
         f_s = self.terms["objective"](x_phys, p)
@@ -288,7 +294,8 @@ class RefineProblem:
         hi[6 : 6 + n] = np.minimum(hand.joint_upper, c["theta"] + cfg.trust_joint_rad)
         # friction pyramid inscribed in the cone of μ
         fmax = cfg.wrench_friction * cfg.wrench_force_n / np.sqrt(2.0)
-        lo[self.nx - 2 * self.n_fingers :], hi[self.nx - 2 * self.n_fingers :] = -fmax, fmax
+        if self.n_friction:
+            lo[self.nx - self.n_friction :], hi[self.nx - self.n_friction :] = -fmax, fmax
         return lo, hi
 
     def solve(self, x0, p, lbx, ubx, lam_x0=None, lam_g0=None) -> dict:

@@ -73,12 +73,17 @@ def grasp_contacts(hand, obj, wrist_pos, wrist_quat, joints, reach: np.ndarray, 
     return bodies, finger, points, normals
 
 
-def cone_edges(normal: np.ndarray, mu: float, k: int) -> np.ndarray:
-    """(k, 3) unit edges of the friction cone of half-angle atan(μ) about ``normal``."""
+def tangents(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors completing the unit ``normal`` to an orthonormal frame."""
     a = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     t1 = np.cross(normal, a)
     t1 /= np.linalg.norm(t1)
-    t2 = np.cross(normal, t1)
+    return t1, np.cross(normal, t1)
+
+
+def cone_edges(normal: np.ndarray, mu: float, k: int) -> np.ndarray:
+    """(k, 3) unit edges of the friction cone of half-angle atan(μ) about ``normal``."""
+    t1, t2 = tangents(normal)
     phi = 2 * np.pi * np.arange(k) / k
     e = normal[None] + mu * (np.cos(phi)[:, None] * t1[None] + np.sin(phi)[:, None] * t2[None])
     return e / np.linalg.norm(e, axis=1, keepdims=True)

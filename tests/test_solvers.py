@@ -81,7 +81,11 @@ def test_term_jacobians_match_finite_differences(allegro_problem, linearized, te
 
 def test_wrench_term_is_the_net_wrench_of_the_finger_forces(allegro_problem, linearized):
     ref, state, p, x = linearized
-    pr, hand = allegro_problem, allegro_problem.hand
+    hand = allegro_problem.hand
+    assert allegro_problem.n_friction == 0  # no force variables while the term is off
+    pr = RefineProblem(hand, RefineConfig(lambda_wrench=10.0))
+    assert pr.nx == allegro_problem.nx + 2 * pr.n_fingers
+    x = np.concatenate([x, np.random.default_rng(1).uniform(-0.5, 0.5, size=2 * pr.n_fingers)])
     P = pr.layout.unpack(p)
     assert P["finger_select"].sum() == pr.n_fingers  # a touch point per finger, active or not
     P["finger_active"][:] = 1.0  # the open fingers are over 2 cm away: switch them all on
