@@ -112,20 +112,16 @@ class Refiner:
         best = self._finish(self._solve(self.problem, lin, prior, prior, before), before)
         if cfg.squeeze == "balanced" and cfg.repair_residual > 0 and best["status"] == "ok" and not best["grip_residual"] < cfg.repair_residual:
             problem, lin2 = self._repair_problem()
-            state = GraspState(prior.t0, prior.R0, *self._offsets(best))
-            rep = self._finish(self._solve(problem, lin2, prior, state, best["after"], cfg.repair_max_outer), before)
+            rep = self._finish(self._solve(problem, lin2, prior, best["state"], best["after"], cfg.repair_max_outer), before)
             rep["outer_iterations"] += best["outer_iterations"]
             rep["inner_iterations"] += best["inner_iterations"]
-            if rep["status"] == "ok" and rep["grip_residual"] < best["grip_residual"]:
+            old, new = best["grip_residual"], rep["grip_residual"]
+            if rep["status"] == "ok" and (new < old or (np.isnan(old) and np.isfinite(new))):
                 best = rep
             else:
                 best["outer_iterations"], best["inner_iterations"] = rep["outer_iterations"], rep["inner_iterations"]
         best["seconds"] = time.perf_counter() - t_start
         return best
-
-    @staticmethod
-    def _offsets(row: dict):
-        return row["state"].dt, row["state"].dw, row["state"].theta
 
     def _repair_problem(self):
         if self._repair is None:
