@@ -7,13 +7,15 @@ seeds it is the main reason grasps fail (the object had turned by a median 18–
 fingers had closed, before any external force). The balanced squeeze chooses the forces first:
 
 1. contacts: for every hand body, its collision geom nearest the object, if within
-   ``contact_gap_m`` — the witness point and the unit normal along which the hand pushes;
-2. forces: each contact's force in its friction cone (``friction`` μ, ``cone_edges`` edges),
-   every finger pushing with at least ``finger_force_n`` along its normals, the palm (and any
-   body without joints) pushing only as much as balance needs; chosen by bounded least squares
-   (``scipy.optimize.lsq_linear``) to make the net wrench on the object as small as possible,
-   torques taken about the centre of mass and divided by the mean contact radius;
-3. torques τ = Σ Jᵢᵀ fᵢ (Jᵢ the point Jacobian of contact i from the hinge axes), and θ_squeeze = θ_contact + τ / k_p, clipped to the joint limits.
+   ``squeeze_contact_gap_m`` — the witness point and the unit normal along which the hand pushes;
+2. forces: each contact's force in its friction cone (μ ``squeeze_friction``,
+   ``squeeze_cone_edges`` edges), every finger pushing with at least ``squeeze_force_n`` along
+   its normals, the palm (and any body without joints) pushing only as much as balance needs;
+   chosen by bounded least squares (``scipy.optimize.lsq_linear``) to make the net wrench on the
+   object as small as possible, torques taken about the centre of mass and divided by the mean
+   contact radius;
+3. torques τ = Σ Jᵢᵀ fᵢ (Jᵢ the point Jacobian of contact i, from the hinge axes), and
+   θ_squeeze = θ_contact + τ / ``squeeze_kp``, clipped to the joint limits (and couplings).
 
 No torch; numpy and scipy only, so the refinement keeps its dependencies.
 """
