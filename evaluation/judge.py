@@ -203,6 +203,25 @@ class JudgeResult:
         return cls(config=config, meta=dict(meta or {}), **fields)
 
 
+def link_contacts(contacts, distance: float) -> tuple[list, list]:
+    """One contact point and unit normal per hand link for ε: the mean of the link's contacts
+    within ``distance`` (``contacts``: (link, distance, point, normal) tuples). A link whose
+    normals cancel (pinching a thin part from both sides) keeps each contact instead."""
+    points, normals = [], []
+    for link in sorted({c[0] for c in contacts}):
+        mine = [c for c in contacts if c[0] == link and abs(c[1]) < distance]
+        if not mine:
+            continue
+        n = np.mean([c[3] for c in mine], axis=0)
+        if np.linalg.norm(n) > 1e-6:
+            points.append(np.mean([c[2] for c in mine], axis=0))
+            normals.append(n / np.linalg.norm(n))
+        else:
+            points.extend(np.asarray(c[2]) for c in mine)
+            normals.extend(np.asarray(c[3]) / np.linalg.norm(c[3]) for c in mine)
+    return points, normals
+
+
 def _delta(pose_a: np.ndarray, pose_b: np.ndarray) -> tuple[float, float]:
     """Translation (m) and rotation angle (deg) from pose a to pose b, both (7,) pos + wxyz."""
     dt = float(np.linalg.norm(pose_b[:3] - pose_a[:3]))
@@ -377,13 +396,7 @@ class Judge:
         mj_depth = max([0.0] + [-c[1] for c in contacts])
         near = [c for c in contacts if c[1] < cfg.contact_distance_m]
         links = sorted({c[0] for c in near})
-        points, normals = [], []
-        for link in links:
-            mine = [c for c in near if c[0] == link and abs(c[1]) < cfg.contact_distance_m]
-            if mine:
-                points.append(np.mean([c[2] for c in mine], axis=0))
-                n = np.mean([c[3] for c in mine], axis=0)
-                normals.append(n / np.linalg.norm(n))
+        points, normals = link_contacts(near, cfg.contact_distance_m)
         centre = s.data.xipos[s.object_body].copy()
         eps = epsilon_q1(np.array(points), np.array(normals), centre, cfg.q1_friction_scale * cfg.friction[0], cfg.q1_cone_edges) if points else 0.0
         poses = self.hand.geom_poses(t, q, th)

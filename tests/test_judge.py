@@ -195,3 +195,21 @@ def test_cli_eval_json_and_render(tmp_path, sphere_case):
     assert blue.mean() > 0.005  # the object is in the picture
     r = subprocess.run([sys.executable, "-m", "optigrasp.cli", "eval", str(tmp_path / "missing.npz"), "--object", "x"], capture_output=True, text=True)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_link_contacts_average_per_link_and_keep_opposed_contacts():
+    from optigrasp.evaluation.judge import link_contacts
+
+    up, down = np.array([0.0, 0, 1]), np.array([0.0, 0, -1])
+    contacts = [
+        ("index_tip", 0.0005, np.array([0.0, 0, 0.01]), up),
+        ("index_tip", 0.001, np.array([0.002, 0, 0.01]), up),
+        ("thumb_tip", 0.0, np.array([0.0, 0, -0.01]), down),
+        ("thumb_tip", 0.0, np.array([0.0, 0, 0.01]), up),  # pinching a thin part: normals cancel
+        ("ring_tip", 0.005, np.array([0.0, 0.02, 0]), up),  # beyond the contact distance
+    ]
+    points, normals = link_contacts(contacts, 0.002)
+    assert len(points) == 3 and all(np.isfinite(n).all() for n in normals)
+    np.testing.assert_allclose(points[0], [0.001, 0, 0.01])
+    np.testing.assert_allclose(normals[0], up)
+    np.testing.assert_allclose(np.stack(normals[1:]), [down, up])
