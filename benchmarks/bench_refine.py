@@ -48,7 +48,8 @@ def perturbed_seeds(hand, grasps, rng):
 
 def main() -> int:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--dataset", type=pathlib.Path, default=ROOT / "assets" / "benchmarks" / "allegro_validation_grasps")
+    parser.add_argument("--dataset", type=pathlib.Path, default=ROOT / "assets" / "benchmarks" / "allegro_validation_grasps",
+                        help="grasps to perturb (any hand's dataset, e.g. assets/datasets/leap: training objects)")
     parser.add_argument("--judge-cases", type=pathlib.Path, default=ROOT.parent / "shared" / "judge-cases",
                         help="also refine DexGraspBench's hand-built reference grasps (perturbed the same way), if present")
     parser.add_argument("--max-grasps", type=int, default=150)
@@ -82,7 +83,8 @@ def main() -> int:
     ds = GraspDataset(args.dataset)
     hand = load_hand(ds.hand)
     rng = np.random.default_rng(2026)
-    sets = {"validation": []}
+    set_name = "validation" if args.dataset.name.endswith("validation_grasps") else args.dataset.name
+    sets = {set_name: []}
     total = 0
     for obj_name in ds.objects:
         shards = [ds.load_shard(obj_name, k) for k in ds.shard_indices(obj_name)]
@@ -93,9 +95,9 @@ def main() -> int:
         g = g.subset(slice(0, max(0, min(len(g), args.max_grasps - total))))
         if len(g) == 0:
             break
-        sets["validation"].append((obj_name, lambda name=obj_name: load_object(name), g, perturbed_seeds(hand, g, rng)))
+        sets[set_name].append((obj_name, lambda name=obj_name: load_object(name), g, perturbed_seeds(hand, g, rng)))
         total += len(g)
-    if (args.judge_cases / "dexgraspbench_reference.json").is_file():
+    if ds.hand == "allegro" and (args.judge_cases / "dexgraspbench_reference.json").is_file():  # the cases are Allegro grasps
         from optigrasp.geometry import ObjectGeometry
 
         sets["dexgraspbench_cases"] = []
