@@ -120,6 +120,7 @@ class Refiner:
                 best = rep
             else:
                 best["outer_iterations"], best["inner_iterations"] = rep["outer_iterations"], rep["inner_iterations"]
+        best["pregrasp"], best["pregrasp_penetration"] = self.pregrasp(best["wrist_pos"], best["wrist_quat"], best["joints"])
         best["seconds"] = time.perf_counter() - t_start
         return best
 
@@ -174,7 +175,7 @@ class Refiner:
                 "ipopt_status": ipopt_status, "solved_ok": solved_ok}
 
     def _finish(self, solved: dict, before) -> dict:
-        """Status, pregrasp and squeeze of a solved grasp."""
+        """Status and squeeze of a solved grasp (its pregrasp is computed once, for the grasp kept)."""
         cfg = self.config
         state, after = solved["state"], solved["after"]
         t, q, th = state.wrist_pos, state.wrist_quat, state.theta
@@ -184,12 +185,11 @@ class Refiner:
             status = "penetration"
         else:
             status = "solver_failed"
-        pre, pre_pen = self.pregrasp(t, q, th)
         squeeze, forces = self.squeeze_with_forces(t, q, th)
         return {
             **solved, "wrist_pos": t, "wrist_quat": q, "joints": th,
-            "pregrasp": pre, "squeeze_joints": squeeze, "grip_residual": forces.relative_residual if forces is not None else np.nan,
-            "status": status, "before": before, "pregrasp_penetration": pre_pen,
+            "squeeze_joints": squeeze, "grip_residual": forces.relative_residual if forces is not None else np.nan,
+            "status": status, "before": before,
         }
 
     def squeeze(self, t, q, th) -> np.ndarray:
