@@ -126,35 +126,24 @@ class RefineConfig:
             raise InvalidConfig("pregrasp_tries must be (opening rad, back-off m) pairs, both >= 0")
         for name in ("contact_threshold_m", "proximity_scale_m", "proximity_scale_rad", "touch_scale_m", "epsilon_m",
                      "activation_m", "trust_translation_m", "trust_rotation_rad", "trust_joint_rad", "step_tolerance",
-                     "ipopt_tol", "ipopt_constr_viol_tol"):
+                     "ipopt_tol", "ipopt_constr_viol_tol", "wrench_force_n", "wrench_friction", "wrench_active_m",
+                     "squeeze_force_n", "squeeze_kp", "squeeze_friction", "squeeze_contact_gap_m", "squeeze_regularization"):
             if not getattr(self, name) > 0:
                 raise InvalidConfig(f"{name} must be > 0; got {getattr(self, name)}")
-        for name in ("lambda_ce", "lambda_d", "lambda_touch", "lambda_opposition", "lambda_wrench", "lambda_slack", "solver_margin_m", "self_epsilon_m"):
+        for name in ("lambda_ce", "lambda_d", "lambda_touch", "lambda_opposition", "lambda_wrench", "lambda_slack", "solver_margin_m",
+                     "self_epsilon_m", "grasp_clearance_m", "squeeze_touch_m", "repair_residual", "repair_lambda_wrench"):
             if getattr(self, name) < 0:
                 raise InvalidConfig(f"{name} must be >= 0; got {getattr(self, name)}")
         if self.solver_margin_m >= self.epsilon_m:
             raise InvalidConfig("solver_margin_m must be smaller than epsilon_m")
-        for name in ("penetration_slots_per_body", "max_key_points", "max_outer", "max_outer_recovery", "ipopt_max_iter", "repair_max_outer"):
+        for name in ("penetration_slots_per_body", "max_key_points", "max_outer", "max_outer_recovery", "ipopt_max_iter", "repair_max_outer",
+                     "squeeze_search_steps"):
             if int(getattr(self, name)) < 1:
                 raise InvalidConfig(f"{name} must be >= 1")
         if self.touch_links not in ("finger", "pad"):
             raise InvalidConfig(f"touch_links must be 'finger' or 'pad'; got {self.touch_links!r}")
-        if self.grasp_clearance_m < 0:
-            raise InvalidConfig(f"grasp_clearance_m must be >= 0; got {self.grasp_clearance_m}")
-        for name in ("wrench_force_n", "wrench_friction", "wrench_active_m"):
-            if not getattr(self, name) > 0:
-                raise InvalidConfig(f"{name} must be > 0; got {getattr(self, name)}")
         if self.squeeze not in ("balanced", "delta"):
             raise InvalidConfig(f"squeeze must be 'balanced' or 'delta'; got {self.squeeze!r}")
-        for name in ("squeeze_force_n", "squeeze_kp", "squeeze_friction", "squeeze_contact_gap_m", "squeeze_regularization"):
-            if not getattr(self, name) > 0:
-                raise InvalidConfig(f"{name} must be > 0; got {getattr(self, name)}")
-        if self.repair_residual < 0 or self.repair_lambda_wrench < 0:
-            raise InvalidConfig("repair_residual and repair_lambda_wrench must be >= 0")
-        if int(self.squeeze_search_steps) < 1:
-            raise InvalidConfig("squeeze_search_steps must be >= 1")
-        if self.squeeze_touch_m < 0:
-            raise InvalidConfig(f"squeeze_touch_m must be >= 0; got {self.squeeze_touch_m}")
         if int(self.squeeze_cone_edges) < 3:
             raise InvalidConfig("squeeze_cone_edges must be >= 3")
         if self.ipopt_mu_strategy not in ("adaptive", "monotone"):

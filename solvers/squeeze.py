@@ -142,16 +142,14 @@ def point_jacobians(hand, wrist_pos, wrist_quat, joints, bodies, points) -> np.n
     return J
 
 
-def balanced_squeeze(hand, obj, wrist_pos, wrist_quat, contact_joints, reach, config, center=None):
+def balanced_squeeze(hand, obj, wrist_pos, wrist_quat, contact_joints, reach, config, center):
     """(squeeze joints, GraspForces), or (None, forces) when no finger touches the object.
 
     ``contact_joints``: the grasp with every finger closed to contact; ``config``: a
-    RefineConfig (its ``squeeze_*`` fields).
+    RefineConfig (its ``squeeze_*`` fields); ``center``: the object's centre for torques.
     """
     th = np.asarray(contact_joints, dtype=float)
     bodies, finger, points, normals = grasp_contacts(hand, obj, wrist_pos, wrist_quat, th, reach, config.squeeze_contact_gap_m)
-    if center is None:
-        center = obj.mass_properties().center_of_mass
     if not np.any(finger >= 0):
         empty = np.zeros((len(bodies), 3))
         return None, GraspForces(bodies, finger, points, normals, empty, np.zeros(6))
