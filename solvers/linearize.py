@@ -114,16 +114,8 @@ class Linearizer:
         self.config = problem.config
         self.reach = np.array([float(np.max(np.linalg.norm(g.key_points, axis=1)) + g.radius) for g in hand.geoms])
         self.pairs = self_collision_pairs(hand)
-        tree = hand.tree
-        cand = hand.contact_candidates
-        self.pad_points = []  # per finger: indices of its contact candidates (on the pad links,
-        for f in hand.fingers:  # or on every link of the finger with touch_links="finger")
-            tips = [b for b in hand.fingertips if b in f.bodies]
-            pad = set(tips) | {int(tree.parent[b]) for b in tips}
-            links = f.bodies if self.config.touch_links == "finger" else list(pad)
-            idx = np.flatnonzero(np.isin(cand.body, list(links)))
-            if len(idx):
-                self.pad_points.append(idx)
+        # per finger with contact candidates: the indices of those that may be its touch point
+        self.pad_points = [idx for idx in problem.finger_points if len(idx)]
         self.center = obj.mass_properties().center_of_mass if obj.mesh is not None else obj.surface_points.mean(0)
         self.piece_lo = np.array([p.vertices.min(0) for p in obj.pieces])
         self.piece_hi = np.array([p.vertices.max(0) for p in obj.pieces])
@@ -215,7 +207,9 @@ class Linearizer:
         F = pr.n_fingers
         sel, fnorm = np.zeros((F, len(hand.contact_candidates))), np.tile([0.0, 0.0, 1.0], (F, 1))
         t1, t2, active = np.tile([1.0, 0.0, 0.0], (F, 1)), np.tile([0.0, 1.0, 0.0], (F, 1)), np.zeros(F)
-        for k, idx in enumerate(self.pad_points):
+        for k, idx in enumerate(pr.finger_points):
+            if not len(idx):
+                continue
             i = idx[np.argmin(dist[idx])]
             sel[k, i] = 1.0
             fnorm[k] = query.normal[i]

@@ -93,6 +93,13 @@ class RefineProblem:
         if N == 0:
             raise InvalidConfig(f"hand {hand.name!r} has no contact candidate points")
         F = len(hand.fingers)
+        # per finger: its contact candidates that may be its touch point (on any of its links,
+        # or on its fingertip and distal links only with touch_links="pad")
+        self.finger_points = []
+        for fg in hand.fingers:
+            tips = [b for b in hand.fingertips if b in fg.bodies]
+            links = fg.bodies if cfg.touch_links == "finger" else list(set(tips) | {int(tree.parent[b]) for b in tips})
+            self.finger_points.append(np.flatnonzero(np.isin(cand.body, list(links))))
         self.n_joints, self.n_contacts, self.n_geoms, self.n_pen, self.n_self, self.n_fingers = n, N, G, C, S, F
         # the tangential force variables exist only when the wrench term is on
         W = 2 * F if cfg.lambda_wrench > 0 else 0
@@ -153,8 +160,16 @@ class RefineProblem:
         slack = ca.sum1(sig) + ca.sum1(sig_self)
         # opposition: the directions from the object's centre to the touching contacts balance
         # (the force balance of unit normal forces with normals approximated radially)
+        # (the touch weights select one point per finger, so the sum runs over each finger's own
+        # candidates: one normalization per finger keeps the Hessian small)
         oc = P["object_center"]
-        balance = sum(P["touch_weight"][i] * (pts[i] - oc) / ca.sqrt(ca.sumsqr(pts[i] - oc) + 1e-6) for i in range(N))
+        tw = P["touch_weight"]
+        balance = ca.SX.zeros(3, 1)
+        for idx in self.finger_points:
+            if len(idx):
+                wk = sum(tw[int(i)] for i in idx)
+                rk = sum(tw[int(i)] * pts[int(i)] for i in idx) - wk * oc
+                balance += wk * rk / ca.sqrt(ca.sumsqr(rk) + 1e-6)
         opposition = ca.sumsqr(balance)
         # wrench: each active finger pushes at its touch point with f_min along the inward
         # normal plus a tangential force in its friction cone (bounds on α, β); the net force
@@ -165,7 +180,7 @@ class RefineProblem:
         ft2 = ca.reshape(P["finger_t2"], 3, F).T
         net_f, net_tau = ca.SX.zeros(3, 1), ca.SX.zeros(3, 1)
         for k in range(F):
-            pk = sum(sel[k, i] * pts[i] for i in range(N))
+            pk = sum((sel[k, int(i)] * pts[int(i)] for i in self.finger_points[k]), ca.SX.zeros(3, 1))
             fk = -cfg.wrench_force_n * fn[k, :].T
             if W:
                 fk += friction[2 * k] * ft1[k, :].T + friction[2 * k + 1] * ft2[k, :].T
