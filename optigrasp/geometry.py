@@ -346,22 +346,31 @@ class ObjectGeometry:
             inside |= piece.contains(p, tol)
         return inside
 
+    def piece_box_distances(self, point) -> np.ndarray:
+        """(P,) Euclidean distance of ``point`` to each convex piece's bounding box (0 inside):
+        a lower bound of its distance to the piece."""
+        c = np.asarray(point, dtype=float)
+        return np.linalg.norm(np.maximum(0.0, np.maximum(self._piece_lo - c, c - self._piece_hi)), axis=1)
+
     def shape_distance(self, shape, T: np.ndarray, reach: float, cutoff: float = np.inf):
         """Smallest signed distance of a coal ``shape`` at pose ``T`` to the convex pieces.
 
-        Pieces whose bounding box is farther than ``reach`` (the shape's bounding radius) plus
-        ``cutoff`` from the shape's origin are skipped. Returns (distance m, point on the shape,
-        point on the object, unit normal from shape to object, piece index), or
+        Pieces whose bounding box is farther than ``reach`` (the shape's bounding radius about its
+        origin) plus ``cutoff`` from the shape's origin are skipped, and so are those that cannot
+        beat the best distance found (nearest boxes first). Returns (distance m, point on the
+        shape, point on the object, unit normal from shape to object, piece index), or
         (inf, None, None, None, -1) when every piece was skipped.
         """
         from optigrasp.collision import IDENTITY, coal_transform, signed_distance
 
-        c = T[:3, 3]
-        margin = reach + cutoff
-        near = np.flatnonzero(np.all((c >= self._piece_lo - margin) & (c <= self._piece_hi + margin), axis=1))
+        bound = self.piece_box_distances(T[:3, 3]) - reach  # lower bounds of the distances
+        order = np.argsort(bound)
         best = (np.inf, None, None, None, -1)
-        Tc = coal_transform(T) if len(near) else None
-        for k in near:
+        Tc = None
+        for k in order:
+            if bound[k] > cutoff or bound[k] >= best[0]:
+                break
+            Tc = coal_transform(T) if Tc is None else Tc
             d, p1, p2, n = signed_distance(shape, Tc, self.pieces[k].shape, IDENTITY)
             if d < best[0]:
                 best = (d, p1, p2, n, int(k))

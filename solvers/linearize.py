@@ -114,11 +114,10 @@ class Linearizer:
         self.config = problem.config
         self.reach = np.array([float(np.max(np.linalg.norm(g.key_points, axis=1)) + g.radius) for g in hand.geoms])
         self.pairs = self_collision_pairs(hand)
+        self._pair_index = np.array(self.pairs, dtype=int).reshape(-1, 2).T
         # per finger with contact candidates: the indices of those that may be its touch point
         self.pad_points = [idx for idx in problem.finger_points if len(idx)]
         self.center = obj.mass_properties().center_of_mass if obj.mesh is not None else obj.surface_points.mean(0)
-        self.piece_lo = np.array([p.vertices.min(0) for p in obj.pieces])
-        self.piece_hi = np.array([p.vertices.max(0) for p in obj.pieces])
 
     # ------------------------------------------------------------------ geometry at a grasp
 
@@ -126,9 +125,7 @@ class Linearizer:
         """For every geom: sorted list of (d, witness on geom, witness on piece, normal geom→piece)."""
         out = []
         for gi, (geom, T) in enumerate(zip(self.hand.geoms, poses)):
-            c = T[:3, 3]
-            margin = self.reach[gi] + cutoff
-            near = np.flatnonzero(np.all((c >= self.piece_lo - margin) & (c <= self.piece_hi + margin), axis=1))
+            near = np.flatnonzero(self.obj.piece_box_distances(T[:3, 3]) <= self.reach[gi] + cutoff)
             rows = []
             Tc = coal_transform(T) if len(near) else None
             for k in near:
@@ -140,11 +137,21 @@ class Linearizer:
         return out
 
     def _self_distances(self, poses, cutoff):
+        """Pairs of ``self.pairs`` closer than ``cutoff``: sorted (d, geom a, geom b, witness on a,
+        witness on b, normal a→b)."""
         rows = []
-        for a, b in self.pairs:
-            Ta, Tb = poses[a], poses[b]
-            if np.linalg.norm(Ta[:3, 3] - Tb[:3, 3]) > self.reach[a] + self.reach[b] + cutoff:
-                continue
+        if not len(self.pairs):
+            return rows
+        a_idx, b_idx = self._pair_index
+        gap = np.linalg.norm(poses[a_idx, :3, 3] - poses[b_idx, :3, 3], axis=1) - self.reach[a_idx] - self.reach[b_idx]
+        near = np.flatnonzero(gap <= cutoff)
+        coal_poses = {}
+        for k in near:
+            a, b = int(a_idx[k]), int(b_idx[k])
+            for g in (a, b):
+                if g not in coal_poses:
+                    coal_poses[g] = coal_transform(poses[g])
+            Ta, Tb = coal_poses[a], coal_poses[b]
             d, p1, p2, n = signed_distance(self.hand.geoms[a].shape, Ta, self.hand.geoms[b].shape, Tb)
             if d < cutoff:
                 rows.append((d, a, b, p1, p2, n))

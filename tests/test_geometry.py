@@ -175,3 +175,23 @@ def test_moved_cloud_gives_moved_geometry(rng):
     np.testing.assert_allclose(b.query(p @ T[:3, :3].T + T[:3, 3]).distance, a.query(p).distance, atol=1e-9)
     assert len(a.pieces) == len(b.pieces)
     np.testing.assert_allclose(sorted(x.volume for x in b.pieces), sorted(x.volume for x in a.pieces), rtol=1e-6)
+
+
+def test_shape_distance_is_the_nearest_piece(mug, rng):
+    """The pruned search (nearest bounding boxes first) returns the brute-force minimum over the
+    pieces, and the box distances are lower bounds of the piece distances."""
+    import coal
+
+    from optigrasp.collision import IDENTITY, signed_distance
+
+    _, g = mug
+    assert len(g.pieces) > 3
+    shape, reach = coal.Capsule(0.008, 0.03), 0.008 + 0.015
+    for _ in range(30):
+        T = pose_to_matrix(rng.uniform(g.bounds[0] - 0.03, g.bounds[1] + 0.03), random_quat(rng))
+        brute = [signed_distance(shape, T, p.shape, IDENTITY)[0] for p in g.pieces]
+        d, _, _, _, k = g.shape_distance(shape, T, reach)
+        assert d == pytest.approx(min(brute), abs=1e-9) and brute[k] == pytest.approx(d, abs=1e-9)
+        assert np.all(g.piece_box_distances(T[:3, 3]) - reach <= np.array(brute) + 1e-9)
+        d_cut = g.shape_distance(shape, T, reach, cutoff=0.005)[0]
+        assert d_cut == pytest.approx(min(brute), abs=1e-9) if min(brute) <= 0.005 else d_cut > 0.005
