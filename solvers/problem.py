@@ -263,7 +263,14 @@ class RefineProblem:
             "ipopt.tol": cfg.ipopt_tol,
             "ipopt.constr_viol_tol": cfg.ipopt_constr_viol_tol,
             "ipopt.max_iter": cfg.ipopt_max_iter,
+            # MUMPS on a KKT system of a few hundred rows: no scaling, no permutation for a
+            # zero-free diagonal, AMD ordering and no iterative refinement unless needed: the
+            # median time per grasp 0.145 → 0.130 s, judged success within noise
+            # (benchmarks/bench_refine.py); ``ipopt_extra`` overrides them
             "ipopt.mumps_scaling": 0,
+            "ipopt.mumps_permuting_scaling": 0,
+            "ipopt.mumps_pivot_order": 0,
+            "ipopt.min_refinement_steps": 0,
             "ipopt.warm_start_init_point": "yes",
             "ipopt.mu_init": cfg.ipopt_mu_init,
             "ipopt.mu_strategy": cfg.ipopt_mu_strategy,
