@@ -44,7 +44,9 @@ class RefineConfig:
     ``ipopt_max_iter``, ``ipopt_mu_init``, ``ipopt_mu_strategy``; ``ipopt_extra``: further (option, value) pairs.
 
     Pregrasp: the first of ``pregrasp_tries`` (joint opening toward the open posture, rad;
-    wrist back-off along −palm normal, m) that is free of the object, else the least penetrating.
+    wrist back-off along −palm normal, m) from which the way to the grasp is free of the object
+    (checked at the pregrasp and ``pregrasp_path_checks`` configurations between it and the
+    grasp, interpolated as the judge does), else the one whose way penetrates least.
 
     Squeeze (``squeeze``): each finger's closing joints close until the finger touches the
     object (within ``squeeze_touch_m``; searched up to ``squeeze_search_rad`` by
@@ -108,6 +110,7 @@ class RefineConfig:
     repair_lambda_wrench: float = 100.0
     repair_max_outer: int = 2
     pregrasp_tries: tuple[tuple[float, float], ...] = ((0.3, 0.0), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
+    pregrasp_path_checks: int = 3
     trust_translation_m: float = 0.02
     trust_rotation_rad: float = 0.2
     trust_joint_rad: float = 0.3
@@ -136,6 +139,8 @@ class RefineConfig:
                 raise InvalidConfig(f"{name} must be >= 0; got {getattr(self, name)}")
         if self.solver_margin_m >= self.epsilon_m:
             raise InvalidConfig("solver_margin_m must be smaller than epsilon_m")
+        if int(self.pregrasp_path_checks) < 0:
+            raise InvalidConfig("pregrasp_path_checks must be >= 0")
         for name in ("penetration_slots_per_body", "max_key_points", "max_outer", "max_outer_recovery", "ipopt_max_iter", "repair_max_outer",
                      "squeeze_search_steps"):
             if int(getattr(self, name)) < 1:

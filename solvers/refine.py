@@ -26,6 +26,7 @@ import numpy as np
 
 from optigrasp.grasps import GraspSet
 from optigrasp.provenance import provenance
+from optigrasp.rotations import slerp
 
 from optigrasp.solvers.config import RefineConfig
 from optigrasp.solvers.linearize import GraspState, Linearizer, state_from_grasp
@@ -263,18 +264,27 @@ class Refiner:
         return out
 
     def pregrasp(self, t, q, th):
-        """The first pregrasp candidate free of the object (else the least penetrating).
+        """The first pregrasp candidate from which the way to the grasp is free of the object
+        (else the one whose way penetrates least), and its penetration (m).
 
         Candidates (``config.pregrasp_tries``) open the closing joints toward the open posture
-        and back the wrist off along −palm normal, by increasing amounts.
+        and back the wrist off along −palm normal, by increasing amounts. The way is checked at
+        the candidate and at ``config.pregrasp_path_checks`` configurations evenly between it
+        and the grasp, interpolated as the judge moves the hand (wrist linearly and by slerp,
+        joints linearly).
         """
-        hand, lin = self.hand, self.linearizer
+        hand, lin, cfg = self.hand, self.linearizer, self.config
         n = hand.palm_normal_world(t, q, th)
+        alphas = np.linspace(0.0, 1.0, cfg.pregrasp_path_checks + 2)[:-1]  # 0: the pregrasp; 1 (the grasp) left out
         best = None
-        for opening, backoff in self.config.pregrasp_tries:
+        for opening, backoff in cfg.pregrasp_tries:
             step = np.clip(hand.open_posture - th, -opening, opening)
             cand = (t - backoff * n, q.copy(), hand.clip_joints(th + np.where(hand.closing != 0, step, 0.0)))
-            d = lin.min_distance(*cand)
+            d = np.inf
+            for a in alphas:
+                d = min(d, lin.min_distance((1 - a) * cand[0] + a * t, slerp(cand[1], q, a), (1 - a) * cand[2] + a * th))
+                if d < 0:
+                    break
             pen = max(0.0, -d)
             if best is None or pen < best[1]:
                 best = (cand, pen)

@@ -263,6 +263,34 @@ def test_same_input_same_output(allegro_problem, box):
     assert np.all(a.pregrasp_penetration == 0.0)
 
 
+def test_pregrasp_way_to_the_grasp_is_checked(allegro_problem, box):
+    """A pregrasp candidate that is free itself but whose way to the grasp meets the object is
+    passed over for the next one; without path checks the first free candidate is taken."""
+    hand = allegro_problem.hand
+    t, q, th = palm_facing(hand, 0.03, 0.01)
+    ref = Refiner(hand, box, problem=allegro_problem)
+    tries = ref.config.pregrasp_tries
+    n = hand.palm_normal_world(t, q, th)
+    calls = []
+
+    def fake_min_distance(wrist_pos, wrist_quat, joints):  # blocked a quarter of the way from the first candidate
+        calls.append((np.array(wrist_pos), np.array(joints)))
+        return -0.002 if len(calls) == 2 else 0.01
+
+    ref.linearizer.min_distance = fake_min_distance
+    (pos, _, joints), pen = ref.pregrasp(t, q, th)
+    assert pen == 0.0 and len(calls) == 2 + ref.config.pregrasp_path_checks + 1
+    np.testing.assert_allclose(pos, t - tries[1][1] * n, atol=1e-12)  # the second candidate
+    first_joints = calls[0][1]
+    np.testing.assert_allclose(calls[1][1], 0.75 * first_joints + 0.25 * th, atol=1e-12)  # on the way, as the judge moves
+    assert not any(np.allclose(c[1], th) for c in calls)  # the grasp itself is not a check
+    calls.clear()
+    ref.config = dataclasses.replace(ref.config, pregrasp_path_checks=0)
+    (pos, _, _), pen = ref.pregrasp(t, q, th)
+    assert len(calls) == 1 and pen == 0.0
+    np.testing.assert_allclose(pos, t - tries[0][1] * n, atol=1e-12)
+
+
 def test_a_solve_can_be_saved_and_reproduced(allegro_problem, linearized, tmp_path):
     pr = allegro_problem
     ref, state, p, _ = linearized
@@ -290,3 +318,5 @@ def test_bad_config():
         RefineConfig(grasp_clearance_m=-0.001)
     with pytest.raises(InvalidConfig, match="squeeze_search_steps"):
         RefineConfig(squeeze_search_steps=0)
+    with pytest.raises(InvalidConfig, match="pregrasp_path_checks"):
+        RefineConfig(pregrasp_path_checks=-1)
