@@ -55,7 +55,9 @@ class RefineConfig:
     balance on the object — each finger pushing ``squeeze_force_n`` along its normals plus
     whatever of its friction cone (μ ``squeeze_friction``, ``squeeze_cone_edges`` edges) balance
     needs, contacts being the hand bodies within ``squeeze_contact_gap_m``, least squares
-    regularized by ``squeeze_regularization`` (see ``optigrasp.solvers.squeeze``); or
+    regularized by ``squeeze_regularization`` (N of net wrench traded for 1 N of added force:
+    a balance bought with large internal forces makes fingers slam, see
+    ``optigrasp.solvers.squeeze``); or
     ``"delta"``: closed by the hand's squeeze delta beyond contact.
 
     Clearance: ``grasp_clearance_m`` — the solver keeps the grasp itself this far from the
@@ -105,7 +107,7 @@ class RefineConfig:
     squeeze_friction: float = 0.5
     squeeze_cone_edges: int = 8
     squeeze_contact_gap_m: float = 0.004
-    squeeze_regularization: float = 0.01
+    squeeze_regularization: float = 0.2
     repair_residual: float = 0.1
     repair_lambda_wrench: float = 100.0
     repair_max_outer: int = 2

@@ -264,31 +264,32 @@ class Refiner:
         return out
 
     def pregrasp(self, t, q, th):
-        """The first pregrasp candidate from which the way to the grasp is free of the object
-        (else the one whose way penetrates least), and its penetration (m).
+        """The pregrasp and its penetration (m, ≥ 0): the first candidate from which the way to
+        the grasp is free of the object, else the free candidate whose way penetrates least,
+        else the least penetrating candidate.
 
         Candidates (``config.pregrasp_tries``) open the closing joints toward the open posture
         and back the wrist off along −palm normal, by increasing amounts. The way is checked at
-        the candidate and at ``config.pregrasp_path_checks`` configurations evenly between it
-        and the grasp, interpolated as the judge moves the hand (wrist linearly and by slerp,
-        joints linearly).
+        ``config.pregrasp_path_checks`` configurations evenly between the candidate and the
+        grasp, interpolated as the judge moves the hand (wrist linearly and by slerp, joints
+        linearly).
         """
         hand, lin, cfg = self.hand, self.linearizer, self.config
         n = hand.palm_normal_world(t, q, th)
-        alphas = np.linspace(0.0, 1.0, cfg.pregrasp_path_checks + 2)[:-1]  # 0: the pregrasp; 1 (the grasp) left out
-        best = None
+        alphas = np.linspace(0.0, 1.0, cfg.pregrasp_path_checks + 2)[1:-1]  # the candidate and the grasp left out
+        best, best_key = None, None
         for opening, backoff in cfg.pregrasp_tries:
             step = np.clip(hand.open_posture - th, -opening, opening)
             cand = (t - backoff * n, q.copy(), hand.clip_joints(th + np.where(hand.closing != 0, step, 0.0)))
-            d = np.inf
-            for a in alphas:
-                d = min(d, lin.min_distance((1 - a) * cand[0] + a * t, slerp(cand[1], q, a), (1 - a) * cand[2] + a * th))
-                if d < 0:
-                    break
-            pen = max(0.0, -d)
-            if best is None or pen < best[1]:
-                best = (cand, pen)
-            if d >= 0:
+            pen = max(0.0, -lin.min_distance(*cand))
+            way = np.inf if pen > 0 else 0.0  # the way's penetration, once the candidate is free
+            if pen == 0:
+                for a in alphas:
+                    way = max(way, -lin.min_distance((1 - a) * cand[0] + a * t, slerp(cand[1], q, a), (1 - a) * cand[2] + a * th))
+            key = (pen, way)
+            if best_key is None or key < best_key:
+                best, best_key = (cand, pen), key
+            if key == (0.0, 0.0):
                 break
         return best
 

@@ -13,7 +13,10 @@ fingers had closed, before any external force). The balanced squeeze chooses the
    its normals, the palm (and any body without joints) pushing only as much as balance needs;
    chosen by bounded least squares (``scipy.optimize.lsq_linear``) to make the net wrench on the
    object as small as possible, torques taken about the centre of mass and divided by the mean
-   contact radius;
+   contact radius, with the added forces penalized (``squeeze_regularization``): a grip balanced
+   only by tens of newtons of internal force makes the fingers slam into a free object, and
+   judged grasps with such grips failed most of the time (18 % success with a finger above 20 N,
+   against 46–50 % at 6–20 N, at a penalty of 0.01);
 3. torques τ = Σ Jᵢᵀ fᵢ (Jᵢ the point Jacobian of contact i, from the hinge axes), and
    θ_squeeze = θ_contact + τ / ``squeeze_kp``, clipped to the joint limits (and couplings).
 

@@ -265,7 +265,8 @@ def test_same_input_same_output(allegro_problem, box):
 
 def test_pregrasp_way_to_the_grasp_is_checked(allegro_problem, box):
     """A pregrasp candidate that is free itself but whose way to the grasp meets the object is
-    passed over for the next one; without path checks the first free candidate is taken."""
+    passed over for the next one; without path checks the first free candidate is taken; when
+    every way is blocked, a free candidate is still preferred to a penetrating one."""
     hand = allegro_problem.hand
     t, q, th = palm_facing(hand, 0.03, 0.01)
     ref = Refiner(hand, box, problem=allegro_problem)
@@ -279,7 +280,7 @@ def test_pregrasp_way_to_the_grasp_is_checked(allegro_problem, box):
 
     ref.linearizer.min_distance = fake_min_distance
     (pos, _, joints), pen = ref.pregrasp(t, q, th)
-    assert pen == 0.0 and len(calls) == 2 + ref.config.pregrasp_path_checks + 1
+    assert pen == 0.0 and len(calls) == 2 * (1 + ref.config.pregrasp_path_checks)  # two candidates, each with its way
     np.testing.assert_allclose(pos, t - tries[1][1] * n, atol=1e-12)  # the second candidate
     first_joints = calls[0][1]
     np.testing.assert_allclose(calls[1][1], 0.75 * first_joints + 0.25 * th, atol=1e-12)  # on the way, as the judge moves
@@ -289,6 +290,21 @@ def test_pregrasp_way_to_the_grasp_is_checked(allegro_problem, box):
     (pos, _, _), pen = ref.pregrasp(t, q, th)
     assert len(calls) == 1 and pen == 0.0
     np.testing.assert_allclose(pos, t - tries[0][1] * n, atol=1e-12)
+    # every way blocked; the first candidate penetrates, the second is free with the shallowest way
+    ref.config = dataclasses.replace(ref.config, pregrasp_path_checks=3)
+    calls.clear()
+
+    def blocked(wrist_pos, wrist_quat, joints):
+        calls.append(1)
+        k = len(calls)
+        if k == 1:
+            return -0.003  # the first candidate itself
+        return 0.01 if (k - 2) % 4 == 0 else -0.001 * (1 + abs(k - 5))  # later candidates free, their ways not
+
+    ref.linearizer.min_distance = blocked
+    (pos, _, _), pen = ref.pregrasp(t, q, th)
+    assert pen == 0.0
+    np.testing.assert_allclose(pos, t - tries[1][1] * n, atol=1e-12)
 
 
 def test_a_solve_can_be_saved_and_reproduced(allegro_problem, linearized, tmp_path):
