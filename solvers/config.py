@@ -46,7 +46,9 @@ class RefineConfig:
     Pregrasp: the first of ``pregrasp_tries`` (joint opening toward the open posture, rad;
     wrist back-off along −palm normal, m) from which the way to the grasp is free of the object
     (checked at the pregrasp and ``pregrasp_path_checks`` configurations between it and the
-    grasp, interpolated as the judge does), else the one whose way penetrates least.
+    grasp, interpolated as the judge does), else the one whose way penetrates least. Small
+    openings come first: fingers that travel far during the approach still lag behind their
+    targets (k_p = 5) when the squeeze begins and strike the object.
 
     Squeeze (``squeeze``): each finger's closing joints close until the finger touches the
     object (within ``squeeze_touch_m``; searched up to ``squeeze_search_rad`` by
@@ -59,6 +61,11 @@ class RefineConfig:
     a balance bought with large internal forces makes fingers slam, see
     ``optigrasp.solvers.squeeze``); or
     ``"delta"``: closed by the hand's squeeze delta beyond contact.
+
+    Synchronized contact (balanced squeeze): with ``squeeze_sync_ratio`` β > 0 the returned grasp
+    is θ_contact − β (θ_squeeze − θ_contact) when that posture is free of the object, so that
+    on the judge's linear ramp from grasp to squeeze every touching finger meets the object at
+    the same moment (β / (1 + β) of the way) and the grip forces grow in proportion.
 
     Clearance: ``grasp_clearance_m`` — the solver keeps the grasp itself this far from the
     object (the squeeze makes the contact), so that reaching the grasp does not push it.
@@ -108,10 +115,11 @@ class RefineConfig:
     squeeze_cone_edges: int = 8
     squeeze_contact_gap_m: float = 0.004
     squeeze_regularization: float = 0.2
+    squeeze_sync_ratio: float = 0.5
     repair_residual: float = 0.1
     repair_lambda_wrench: float = 100.0
     repair_max_outer: int = 2
-    pregrasp_tries: tuple[tuple[float, float], ...] = ((0.3, 0.0), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
+    pregrasp_tries: tuple[tuple[float, float], ...] = ((0.05, 0.0), (0.05, 0.005), (0.1, 0.01), (0.2, 0.02), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
     pregrasp_path_checks: int = 3
     trust_translation_m: float = 0.02
     trust_rotation_rad: float = 0.2
@@ -136,7 +144,8 @@ class RefineConfig:
             if not getattr(self, name) > 0:
                 raise InvalidConfig(f"{name} must be > 0; got {getattr(self, name)}")
         for name in ("lambda_ce", "lambda_d", "lambda_touch", "lambda_opposition", "lambda_wrench", "lambda_slack", "solver_margin_m",
-                     "self_epsilon_m", "grasp_clearance_m", "squeeze_touch_m", "repair_residual", "repair_lambda_wrench"):
+                     "self_epsilon_m", "grasp_clearance_m", "squeeze_touch_m", "repair_residual", "repair_lambda_wrench",
+                     "squeeze_sync_ratio"):
             if getattr(self, name) < 0:
                 raise InvalidConfig(f"{name} must be >= 0; got {getattr(self, name)}")
         if self.solver_margin_m >= self.epsilon_m:

@@ -186,11 +186,20 @@ class Refiner:
             status = "penetration"
         else:
             status = "solver_failed"
-        squeeze, forces = self.squeeze_with_forces(t, q, th)
+        squeeze, forces, contact = self._squeeze(t, q, th)
+        if cfg.squeeze_sync_ratio > 0 and forces is not None:
+            # every touching finger stops short of contact by a fixed share of its squeeze
+            # offset: along the judge's linear ramp all fingers then meet the object at the same
+            # moment and their forces grow in proportion, balanced throughout (a finger arriving
+            # first spins a light free object before the others hold it)
+            synced = self.hand.clip_joints(contact - cfg.squeeze_sync_ratio * (squeeze - contact))
+            check = self.linearizer.exact_check(t, q, synced)
+            if check.penetration == 0.0 and check.self_penetration <= cfg.self_epsilon_m:
+                th, after = synced, check
         return {
             **solved, "wrist_pos": t, "wrist_quat": q, "joints": th,
             "squeeze_joints": squeeze, "grip_residual": forces.relative_residual if forces is not None else np.nan,
-            "status": status, "before": before,
+            "status": status, "before": before, "after": after,
         }
 
     def squeeze(self, t, q, th) -> np.ndarray:
@@ -198,7 +207,11 @@ class Refiner:
         return self.squeeze_with_forces(t, q, th)[0]
 
     def squeeze_with_forces(self, t, q, th):
-        """(squeeze joints, GraspForces or None) of the grasp (``config.squeeze``).
+        """(squeeze joints, GraspForces or None) of the grasp (``config.squeeze``); see :meth:`_squeeze`."""
+        return self._squeeze(t, q, th)[:2]
+
+    def _squeeze(self, t, q, th):
+        """(squeeze joints, GraspForces or None, contact joints) of the grasp (``config.squeeze``).
 
         Every finger first closes until it touches (searched up to ``squeeze_search_rad``).
         ``"balanced"``: then the joints are offset by τ / k_p, τ the torques of grip forces that
@@ -218,8 +231,8 @@ class Refiner:
         if cfg.squeeze == "balanced":
             out, forces = balanced_squeeze(hand, self.obj, t, q, hand.clip_joints(contact), self.linearizer.reach, cfg, self.linearizer.center)
             if out is not None:
-                return out, forces
-        return hand.clip_joints(delta), None
+                return out, forces, hand.clip_joints(contact)
+        return hand.clip_joints(delta), None, hand.clip_joints(contact)
 
     def closures_to_contact(self, t, q, th) -> list[tuple[list[int], float, bool]]:
         """Per finger with closing joints: (those joints, the closing angle at which the finger

@@ -167,3 +167,45 @@ def test_refined_grasps_are_ranked_by_how_well_their_grip_balances():
     finite = np.isfinite(res.grip_residual)
     assert finite.any()
     np.testing.assert_allclose(res.grasps.score[finite], -res.grip_residual[finite])
+
+
+def test_refined_grasp_stops_short_of_contact_in_proportion_to_the_squeeze():
+    """With ``squeeze_sync_ratio`` β the refined grasp is θ_c − β (θ_squeeze − θ_c) (θ_c: every
+    finger closed to contact), free of the object: the judge's linear ramp from the grasp to the
+    squeeze passes through θ_c at β / (1 + β) for every finger at once."""
+    import dataclasses
+    import pathlib
+
+    from optigrasp.dataset import GraspDataset
+    from optigrasp.objects import load_object
+    from optigrasp.solvers.refine import Refiner
+
+    ds = GraspDataset(pathlib.Path(__file__).resolve().parents[1] / "assets" / "benchmarks" / "allegro_validation_grasps")
+    hand = load_hand(ds.hand)
+    name = ds.objects[0]
+    grasps = ds.load_shard(name, ds.shard_indices(name)[0]).grasps
+    obj = load_object(name)
+    cfg = RefineConfig(repair_residual=0.0)
+    synced = Refiner(hand, obj, cfg)
+    plain = Refiner(hand, obj, dataclasses.replace(cfg, squeeze_sync_ratio=0.0))
+    beta = cfg.squeeze_sync_ratio
+    checked = 0
+    for i in range(4):
+        a = plain.refine_one(grasps.wrist_pos[i], grasps.wrist_quat[i], grasps.joints[i])
+        b = synced.refine_one(grasps.wrist_pos[i], grasps.wrist_quat[i], grasps.joints[i])
+        np.testing.assert_array_equal(a["wrist_pos"], b["wrist_pos"])  # same solve, same wrist
+        np.testing.assert_allclose(a["squeeze_joints"], b["squeeze_joints"], atol=1e-12)
+        if np.isnan(a["grip_residual"]):
+            continue
+        t, q = a["wrist_pos"], a["wrist_quat"]
+        squeeze, _, contact = plain._squeeze(t, q, a["joints"])
+        expected = hand.clip_joints(contact - beta * (squeeze - contact))
+        if np.array_equal(b["joints"], a["joints"]):  # kept as solved only when the synced posture is not free
+            assert synced.linearizer.exact_check(t, q, expected).penetration > 0
+            continue
+        np.testing.assert_allclose(b["joints"], expected, atol=1e-12)
+        assert synced.linearizer.exact_check(t, q, b["joints"]).penetration == 0.0
+        ramp = b["joints"] + beta / (1 + beta) * (b["squeeze_joints"] - b["joints"])
+        np.testing.assert_allclose(ramp, contact, atol=1e-9)
+        checked += 1
+    assert checked >= 2
