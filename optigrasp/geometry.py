@@ -346,24 +346,27 @@ class ObjectGeometry:
             inside |= piece.contains(p, tol)
         return inside
 
-    def piece_box_distances(self, point) -> np.ndarray:
-        """(P,) Euclidean distance of ``point`` to each convex piece's bounding box (0 inside):
-        a lower bound of its distance to the piece."""
-        c = np.asarray(point, dtype=float)
-        return np.linalg.norm(np.maximum(0.0, np.maximum(self._piece_lo - c, c - self._piece_hi)), axis=1)
+    def piece_box_distances(self, points) -> np.ndarray:
+        """(..., P) Euclidean distance of each point (..., 3) to each convex piece's bounding box
+        (0 inside): a lower bound of its distance to the piece."""
+        c = np.asarray(points, dtype=float)[..., None, :]
+        gap = np.maximum(0.0, np.maximum(self._piece_lo - c, c - self._piece_hi))
+        return np.sqrt(np.einsum("...i,...i->...", gap, gap))
 
-    def shape_distance(self, shape, T: np.ndarray, reach: float, cutoff: float = np.inf):
+    def shape_distance(self, shape, T: np.ndarray, reach: float, cutoff: float = np.inf, box_distances=None):
         """Smallest signed distance of a coal ``shape`` at pose ``T`` to the convex pieces.
 
         Pieces whose bounding box is farther than ``reach`` (the shape's bounding radius about its
         origin) plus ``cutoff`` from the shape's origin are skipped, and so are those that cannot
         beat the best distance found (nearest boxes first). Returns (distance m, point on the
         shape, point on the object, unit normal from shape to object, piece index), or
-        (inf, None, None, None, -1) when every piece was skipped.
+        (inf, None, None, None, -1) when every piece was skipped. ``box_distances``: the
+        shape origin's :meth:`piece_box_distances`, when already computed.
         """
         from optigrasp.collision import IDENTITY, coal_transform, signed_distance
 
-        bound = self.piece_box_distances(T[:3, 3]) - reach  # lower bounds of the distances
+        box = self.piece_box_distances(T[:3, 3]) if box_distances is None else box_distances
+        bound = box - reach  # lower bounds of the distances
         order = np.argsort(bound)
         best = (np.inf, None, None, None, -1)
         Tc = None

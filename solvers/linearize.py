@@ -124,8 +124,9 @@ class Linearizer:
     def _geom_piece_distances(self, poses, cutoff):
         """For every geom: sorted list of (d, witness on geom, witness on piece, normal geom→piece)."""
         out = []
+        box = self.obj.piece_box_distances(poses[:, :3, 3])  # (G, P)
         for gi, (geom, T) in enumerate(zip(self.hand.geoms, poses)):
-            near = np.flatnonzero(self.obj.piece_box_distances(T[:3, 3]) <= self.reach[gi] + cutoff)
+            near = np.flatnonzero(box[gi] <= self.reach[gi] + cutoff)
             rows = []
             Tc = coal_transform(T) if len(near) else None
             for k in near:
@@ -250,11 +251,8 @@ class Linearizer:
     def exact_check(self, wrist_pos, wrist_quat, joints) -> ExactCheck:
         """Exact penetration, self penetration and contact energy at a grasp."""
         hand, cfg = self.hand, self.config
+        pen = max(0.0, -self.min_distance(wrist_pos, wrist_quat, joints, cutoff=0.0))
         poses = hand.geom_poses(wrist_pos, wrist_quat, joints)
-        pen = 0.0
-        for rows in self._geom_piece_distances(poses, cutoff=0.0):
-            if rows:
-                pen = max(pen, -rows[0][0])
         selfp = 0.0
         for row in self._self_distances(poses, cutoff=0.0)[:1]:
             selfp = max(selfp, -row[0])
@@ -268,13 +266,16 @@ class Linearizer:
             pad_distance=pads,
         )
 
-    def min_distance(self, wrist_pos, wrist_quat, joints) -> float:
-        """Smallest signed distance of any hand geom to the object (m; negative: penetration)."""
+    def min_distance(self, wrist_pos, wrist_quat, joints, cutoff: float = 0.05) -> float:
+        """Smallest signed distance of any hand geom to the object (m; negative: penetration),
+        or inf when every geom is farther than ``cutoff``."""
         poses = self.hand.geom_poses(wrist_pos, wrist_quat, joints)
+        box = self.obj.piece_box_distances(poses[:, :3, 3])
         best = np.inf
-        for rows in self._geom_piece_distances(poses, cutoff=0.05):
-            if rows:
-                best = min(best, rows[0][0])
+        for gi in np.argsort(box.min(axis=1) - self.reach):  # nearest geoms first
+            # pieces that cannot beat the best distance so far are skipped (nearest boxes first)
+            d = self.obj.shape_distance(self.hand.geoms[gi].shape, poses[gi], self.reach[gi], min(cutoff, best), box[gi])[0]
+            best = min(best, d)
         return best
 
 
