@@ -263,6 +263,25 @@ def test_same_input_same_output(allegro_problem, box):
     assert np.all(a.pregrasp_penetration == 0.0)
 
 
+def test_min_distance_and_exact_penetration_are_the_brute_force_minimum(allegro_problem, box):
+    """The pruned searches give the minimum over every (geom, piece) pair."""
+    from optigrasp.collision import IDENTITY, signed_distance
+
+    from optigrasp.objects import load_object
+
+    hand = allegro_problem.hand
+    mug = load_object("mug_v00")  # many convex pieces
+    for obj in (box, mug):
+        ref = Refiner(hand, obj, problem=allegro_problem)
+        for gap in (-0.004, 0.0005, 0.01, 0.04):
+            t, q, th = palm_facing(hand, 0.03, gap)
+            poses = hand.geom_poses(t, q, th)
+            brute = min(signed_distance(g.shape, poses[i], p.shape, IDENTITY)[0] for i, g in enumerate(hand.geoms) for p in obj.pieces)
+            d = ref.linearizer.min_distance(t, q, th)
+            assert d == pytest.approx(brute, abs=1e-9) if brute <= 0.05 else d == np.inf
+            assert ref.linearizer.exact_check(t, q, th).penetration == pytest.approx(max(0.0, -brute), abs=1e-9)
+
+
 def test_pregrasp_way_to_the_grasp_is_checked(allegro_problem, box):
     """A pregrasp candidate that is free itself but whose way to the grasp meets the object is
     passed over for the next one; without path checks the first free candidate is taken; when
