@@ -1,6 +1,6 @@
 """Refinement benchmark: speed and quality of the NLP refinement on perturbed grasps.
 
-    python benchmarks/bench_refine.py [--max-grasps K] [--rows default,seed,delta,wrench] [--row NAME=JSON] [--json]
+    python benchmarks/bench_refine.py [--max-grasps K] [--rows default,seed,delta,wrench] [--row NAME=JSON] [--jit] [--json]
 
 Coarse grasps, two sets: (1) the grasps of assets/benchmarks/allegro_validation_grasps (made
 by ``optigrasp datagen`` on 30 validation objects, seed 1; they passed the seed test) and (2)
@@ -23,6 +23,7 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse
+import dataclasses
 import json
 import pathlib
 import sys
@@ -55,6 +56,7 @@ def main() -> int:
     parser.add_argument("--max-grasps", type=int, default=150)
     parser.add_argument("--row", action="append", default=[], help="NAME=JSON of RefineConfig fields")
     parser.add_argument("--rows", default="default,seed,delta,wrench", help="which of the built-in rows to run (comma-separated; '' for none)")
+    parser.add_argument("--jit", action="store_true", help="compile every row's problem (RefineConfig jit=True; built once, ~30 s each)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
@@ -80,6 +82,8 @@ def main() -> int:
     for spec in args.row:
         name, js = spec.split("=", 1)
         rows_cfg[name] = RefineConfig(**json.loads(js))
+    if args.jit:
+        rows_cfg = {name: dataclasses.replace(cfg, jit=True) for name, cfg in rows_cfg.items()}
     ds = GraspDataset(args.dataset)
     hand = load_hand(ds.hand)
     rng = np.random.default_rng(2026)

@@ -21,6 +21,7 @@ __all__ = [
     "InvalidConfig",
     "InvalidDataset",
     "RenderUnavailable",
+    "CompilerUnavailable",
 ]
 
 
@@ -79,3 +80,8 @@ class InvalidDataset(OptigraspError):
 
 class RenderUnavailable(OptigraspError):
     """No OpenGL context could be created for offscreen rendering."""
+
+
+class CompilerUnavailable(OptigraspError):
+    """A compiled refinement problem (``RefineConfig(jit=True)``) was asked for, but no C
+    compiler could build it; the message names the compiler tried and its output."""

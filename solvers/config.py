@@ -42,6 +42,8 @@ class RefineConfig:
     ``trust_rotation_rad``, ``trust_joint_rad`` per iteration; stop when the step is below
     ``step_tolerance`` (max-norm, m and rad). IPOPT: ``ipopt_tol``, ``ipopt_constr_viol_tol``,
     ``ipopt_max_iter``, ``ipopt_mu_init``, ``ipopt_mu_strategy``; ``ipopt_extra``: further (option, value) pairs.
+    ``jit``: compile the problem's functions with the system C compiler (about 30 s once per hand
+    and configuration, then cached; about a fifth less time per grasp, same iterates).
 
     Pregrasp: the first of ``pregrasp_tries`` (joint opening toward the open posture, rad;
     wrist back-off along −palm normal, m) from which the way to the grasp is free of the object
@@ -131,6 +133,7 @@ class RefineConfig:
     ipopt_mu_init: float = 0.01
     ipopt_mu_strategy: str = "adaptive"
     ipopt_extra: tuple[tuple[str, object], ...] = ()
+    jit: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "ipopt_extra", tuple(tuple(kv) for kv in self.ipopt_extra))  # hashable
@@ -162,6 +165,8 @@ class RefineConfig:
             raise InvalidConfig(f"squeeze must be 'balanced' or 'delta'; got {self.squeeze!r}")
         if int(self.squeeze_cone_edges) < 3:
             raise InvalidConfig("squeeze_cone_edges must be >= 3")
+        if not isinstance(self.jit, bool):
+            raise InvalidConfig(f"jit must be True or False; got {self.jit!r}")
         if self.ipopt_mu_strategy not in ("adaptive", "monotone"):
             raise InvalidConfig("ipopt_mu_strategy must be 'adaptive' or 'monotone'")
         if not -1.0 <= self.plane_dedup_cos <= 1.0:

@@ -33,13 +33,19 @@ linearization, |φ| ≤ μ f₀/√2), r the mean contact radius.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
+import os
+import pathlib
+import shutil
+import subprocess
+import tempfile
 
 import casadi as ca
 import numpy as np
 
 from optigrasp.contacts import farthest_point_sampling
-from optigrasp.errors import InvalidConfig
+from optigrasp.errors import CompilerUnavailable, InvalidConfig
 from optigrasp.kinematics.casadi_fk import body_transforms, rotvec_matrix
 
 from optigrasp.solvers.config import RefineConfig
@@ -277,6 +283,8 @@ class RefineProblem:
         }
         opts.update({f"ipopt.{k}": v for k, v in cfg.ipopt_extra})
         self.solver = ca.nlpsol("refine", "ipopt", {"x": xs, "p": p, "f": f_s, "g": g_s}, opts)
+        if cfg.jit:
+            self.solver = _compiled(self.solver, opts)
 
     # ------------------------------------------------------------------ helpers
 
@@ -357,3 +365,43 @@ class RefineProblem:
         fields["ipopt_extra"] = tuple(tuple(kv) for kv in fields.get("ipopt_extra", ()))
         out["config"] = RefineConfig(**fields)
         return out
+
+
+JIT_FLAGS = ("-O1", "-fPIC", "-shared")  # -O1: 30 s to build the Allegro problem; -O2/-O3 build far longer for little gain
+
+
+def compiled_problem_dir() -> pathlib.Path:
+    """Where compiled problems are kept (``$OPTIGRASP_CACHE_DIR/refine``, default
+    ``~/.cache/optigrasp/refine``), one shared library per generated source."""
+    return pathlib.Path(os.environ.get("OPTIGRASP_CACHE_DIR", pathlib.Path.home() / ".cache" / "optigrasp")) / "refine"
+
+
+def _compiled(solver, opts: dict):
+    """The same IPOPT solver with its NLP functions (objective, constraints, their derivatives
+    and the Lagrangian Hessian) compiled to machine code: CasADi generates the C source, the
+    system compiler (``$CC``, else ``cc``) builds it once, and the library is kept under
+    :func:`compiled_problem_dir` by the SHA-256 of the source, so later processes load it in
+    milliseconds. The iterates are those of the interpreted functions."""
+    with tempfile.TemporaryDirectory(prefix="optigrasp-refine-") as tmp:
+        cwd = os.getcwd()
+        os.chdir(tmp)  # generate_dependencies writes into the working directory
+        try:
+            solver.generate_dependencies("refine_nlp.c")
+        finally:
+            os.chdir(cwd)
+        source = pathlib.Path(tmp) / "refine_nlp.c"
+        digest = hashlib.sha256(source.read_bytes()).hexdigest()[:24]
+        target = compiled_problem_dir() / f"refine_{digest}.so"
+        if not target.is_file():
+            compiler = os.environ.get("CC", "cc")
+            if shutil.which(compiler) is None:
+                raise CompilerUnavailable(f"RefineConfig(jit=True) needs a C compiler; {compiler!r} is not on PATH (set CC, or use jit=False)")
+            target.parent.mkdir(parents=True, exist_ok=True)
+            built = pathlib.Path(tmp) / "refine_nlp.so"
+            run = subprocess.run([compiler, *JIT_FLAGS, str(source), "-o", str(built), "-lm"], capture_output=True, text=True)
+            if run.returncode != 0:
+                raise CompilerUnavailable(f"{compiler} could not build the refinement problem: {run.stderr.strip()[-500:]}")
+            partial = target.with_suffix(f".{os.getpid()}.part")
+            shutil.copyfile(built, partial)
+            os.replace(partial, target)  # atomic: a concurrent process sees the whole library or none
+    return ca.nlpsol("refine", "ipopt", str(target), opts)

@@ -340,6 +340,39 @@ def test_a_solve_can_be_saved_and_reproduced(allegro_problem, linearized, tmp_pa
     assert a["return_status"] == b["return_status"]
 
 
+@pytest.mark.slow
+def test_a_compiled_problem_solves_like_the_interpreted_one(allegro_problem, linearized):
+    """jit=True: the compiled functions give the same iterates; the library is built once and
+    the next problem loads it from the cache."""
+    import time
+
+    from optigrasp.solvers.problem import compiled_problem_dir
+
+    pr = allegro_problem
+    compiled = RefineProblem(pr.hand, dataclasses.replace(pr.config, jit=True))
+    ref, state, p, _ = linearized
+    x0 = pr.feasible_slacks(ref._x(state), p)
+    lbx, ubx = pr.x_bounds(x0)
+    a, b = pr.solve(x0, p, lbx, ubx), compiled.solve(x0, p, lbx, ubx)
+    np.testing.assert_allclose(b["x"], a["x"], rtol=0, atol=1e-10)
+    assert a["iterations"] == b["iterations"] and a["return_status"] == b["return_status"]
+    libraries = list(compiled_problem_dir().glob("refine_*.so"))
+    assert len(libraries) == 1
+    t = time.perf_counter()
+    RefineProblem(pr.hand, dataclasses.replace(pr.config, jit=True))
+    assert time.perf_counter() - t < 10.0  # loaded, not rebuilt (a build takes ~30 s)
+    assert list(compiled_problem_dir().glob("refine_*.so")) == libraries
+
+
+def test_a_missing_compiler_is_a_clear_error(allegro_problem, monkeypatch, tmp_path):
+    from optigrasp.errors import CompilerUnavailable
+
+    monkeypatch.setenv("OPTIGRASP_CACHE_DIR", str(tmp_path))  # nothing cached: it must build
+    monkeypatch.setenv("CC", "no-such-compiler")
+    with pytest.raises(CompilerUnavailable, match="no-such-compiler"):
+        RefineProblem(allegro_problem.hand, dataclasses.replace(allegro_problem.config, jit=True))
+
+
 def test_bad_config():
     with pytest.raises(InvalidConfig):
         RefineConfig(epsilon_m=0.0005, solver_margin_m=0.001)
@@ -355,3 +388,5 @@ def test_bad_config():
         RefineConfig(squeeze_search_steps=0)
     with pytest.raises(InvalidConfig, match="pregrasp_path_checks"):
         RefineConfig(pregrasp_path_checks=-1)
+    with pytest.raises(InvalidConfig, match="jit"):
+        RefineConfig(jit="yes")
