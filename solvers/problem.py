@@ -383,12 +383,13 @@ def _compiled(solver, opts: dict):
     :func:`compiled_problem_dir` by the SHA-256 of the source, so later processes load it in
     milliseconds. The iterates are those of the interpreted functions."""
     with tempfile.TemporaryDirectory(prefix="optigrasp-refine-") as tmp:
-        cwd = os.getcwd()
-        os.chdir(tmp)  # generate_dependencies writes into the working directory
-        try:
-            solver.generate_dependencies("refine_nlp.c")
-        finally:
-            os.chdir(cwd)
+        # the source ``solver.generate_dependencies`` writes (into the working directory), here
+        # written into ``tmp``: the NLP and the derivative functions IPOPT calls
+        generator = ca.CodeGenerator("refine_nlp.c")
+        generator.add(solver.oracle())
+        for name in solver.get_function():
+            generator.add(solver.get_function(name))
+        generator.generate(tmp + os.sep)
         source = pathlib.Path(tmp) / "refine_nlp.c"
         digest = hashlib.sha256(source.read_bytes()).hexdigest()[:24]
         target = compiled_problem_dir() / f"refine_{digest}.so"
