@@ -89,12 +89,9 @@ class Refiner:
         self.config = config or RefineConfig()
         self.problem = problem if problem is not None else _problem(hand, self.config)
         self.linearizer = Linearizer(self.problem, obj)
-        # the repair solve's problem is built (or taken from the cache) now, so that no grasp's
-        # time includes it; its linearizer on first use
-        self._repair_config = dataclasses.replace(self.config, lambda_wrench=self.config.repair_lambda_wrench, lambda_opposition=0.0)
-        repairs = self.config.squeeze == "balanced" and self.config.repair_residual > 0
-        self._repair_pr = _problem(hand, self._repair_config) if repairs else None
         self._repair = None  # (problem, linearizer) of the repair solve
+        if self.config.squeeze == "balanced" and self.config.repair_residual > 0:
+            self._repair_problem()  # built now, so that no grasp's time includes it
 
     def _x(self, state: GraspState, problem: RefineProblem | None = None) -> np.ndarray:
         pr = problem or self.problem
@@ -132,7 +129,8 @@ class Refiner:
 
     def _repair_problem(self):
         if self._repair is None:
-            problem = self._repair_pr if self._repair_pr is not None else _problem(self.hand, self._repair_config)
+            cfg = dataclasses.replace(self.config, lambda_wrench=self.config.repair_lambda_wrench, lambda_opposition=0.0)
+            problem = _problem(self.hand, cfg)
             self._repair = (problem, Linearizer(problem, self.obj))
         return self._repair
 
