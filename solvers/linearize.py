@@ -251,8 +251,8 @@ class Linearizer:
     def exact_check(self, wrist_pos, wrist_quat, joints) -> ExactCheck:
         """Exact penetration, self penetration and contact energy at a grasp."""
         hand, cfg = self.hand, self.config
-        pen = max(0.0, -self.min_distance(wrist_pos, wrist_quat, joints, cutoff=0.0))
         poses = hand.geom_poses(wrist_pos, wrist_quat, joints)
+        pen = max(0.0, -self._min_distance(poses, cutoff=0.0))
         selfp = 0.0
         for row in self._self_distances(poses, cutoff=0.0)[:1]:
             selfp = max(selfp, -row[0])
@@ -269,7 +269,9 @@ class Linearizer:
     def min_distance(self, wrist_pos, wrist_quat, joints, cutoff: float = 0.05) -> float:
         """Smallest signed distance of any hand geom to the object (m; negative: penetration),
         or inf when every geom is farther than ``cutoff``."""
-        poses = self.hand.geom_poses(wrist_pos, wrist_quat, joints)
+        return self._min_distance(self.hand.geom_poses(wrist_pos, wrist_quat, joints), cutoff)
+
+    def _min_distance(self, poses, cutoff: float) -> float:
         box = self.obj.piece_box_distances(poses[:, :3, 3])
         best = np.inf
         for gi in np.argsort(box.min(axis=1) - self.reach):  # nearest geoms first
