@@ -23,7 +23,7 @@ from optigrasp import assets
 from optigrasp.errors import InvalidConfig, InvalidMesh
 from optigrasp.grasps import atomic_write_npz
 
-__all__ = ["CoacdConfig", "decompose", "mesh_key", "cache_dirs", "SHIPPED_PIECES_DIR"]
+__all__ = ["CoacdConfig", "decompose", "mesh_key", "cache_dirs", "user_cache_dir", "SHIPPED_PIECES_DIR"]
 
 log = logging.getLogger(__name__)
 SHIPPED_PIECES_DIR = assets.path("objects", "pieces")
@@ -63,10 +63,15 @@ def mesh_key(mesh: trimesh.Trimesh, config: CoacdConfig) -> str:
     return h.hexdigest()[:24]
 
 
+def user_cache_dir(kind: str) -> pathlib.Path:
+    """``$OPTIGRASP_CACHE_DIR/<kind>``, default ``~/.cache/optigrasp/<kind>``: where optigrasp
+    keeps what it computes once per machine (convex pieces, compiled refinement problems)."""
+    return pathlib.Path(os.environ.get("OPTIGRASP_CACHE_DIR", pathlib.Path.home() / ".cache" / "optigrasp")) / kind
+
+
 def cache_dirs() -> list[pathlib.Path]:
     """Where pieces are looked up, in order; the last one is where new ones are written."""
-    user = pathlib.Path(os.environ.get("OPTIGRASP_CACHE_DIR", pathlib.Path.home() / ".cache" / "optigrasp")) / "convex"
-    return [SHIPPED_PIECES_DIR, user]
+    return [SHIPPED_PIECES_DIR, user_cache_dir("convex")]
 
 
 def _load(path: pathlib.Path) -> list[np.ndarray]:

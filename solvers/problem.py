@@ -45,6 +45,7 @@ import casadi as ca
 import numpy as np
 
 from optigrasp.contacts import farthest_point_sampling
+from optigrasp.convex import user_cache_dir
 from optigrasp.errors import CompilerUnavailable, InvalidConfig
 from optigrasp.kinematics.casadi_fk import body_transforms, rotvec_matrix
 
@@ -165,9 +166,9 @@ class RefineProblem:
         )
         slack = ca.sum1(sig) + ca.sum1(sig_self)
         # opposition: the directions from the object's centre to the touching contacts balance
-        # (the force balance of unit normal forces with normals approximated radially)
-        # (the touch weights select one point per finger, so the sum runs over each finger's own
-        # candidates: one normalization per finger keeps the Hessian small)
+        # (the force balance of unit normal forces with normals approximated radially); the
+        # touch weights select one point per finger, so the sum runs over each finger's own
+        # candidates (one normalization per finger keeps the Hessian small)
         oc = P["object_center"]
         tw = P["touch_weight"]
         balance = ca.SX.zeros(3, 1)
@@ -367,13 +368,13 @@ class RefineProblem:
         return out
 
 
-JIT_FLAGS = ("-O1", "-fPIC", "-shared")  # -O1: 30 s to build the Allegro problem; -O2/-O3 build far longer for little gain
+JIT_FLAGS = ("-O1", "-fPIC", "-shared")  # -O1: about 30 s to build the Allegro problem here
 
 
 def compiled_problem_dir() -> pathlib.Path:
     """Where compiled problems are kept (``$OPTIGRASP_CACHE_DIR/refine``, default
     ``~/.cache/optigrasp/refine``), one shared library per generated source."""
-    return pathlib.Path(os.environ.get("OPTIGRASP_CACHE_DIR", pathlib.Path.home() / ".cache" / "optigrasp")) / "refine"
+    return user_cache_dir("refine")
 
 
 def _compiled(solver, opts: dict):
