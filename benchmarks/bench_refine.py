@@ -15,6 +15,7 @@ off), and any RefineConfig JSON given with ``--row NAME=JSON``. Figures per row:
 median and 90th-percentile seconds per refined grasp on one core, outer and IPOPT iterations,
 penetration before/after (exact, coal) and at the pregrasp, share of grasps with judged
 penetration ≤ 1 mm at grasp and pregrasp, and judged success (PROTOCOL.md §1, fc setting);
+where the time goes (IPOPT's own work per iteration, the NLP function evaluations, the rest);
 for rows with the balanced squeeze, judged success of the grasps whose grip balances and of the others.
 """
 
@@ -114,7 +115,8 @@ def main() -> int:
     t_start = time.perf_counter()
     for set_name, items in sets.items():
         results = {name: {"seconds": [], "outer": [], "inner": [], "pen_before": [], "pen_after": [], "pen_pregrasp": [], "ok": [],
-                          "judged_success": [], "judged_pen_ok": [], "grip": []} for name in ["unrefined", *rows_cfg]}
+                          "judged_success": [], "judged_pen_ok": [], "grip": [],
+                          "solver_seconds": [], "function_seconds": []} for name in ["unrefined", *rows_cfg]}
         original_success = []
         for obj_name, make_obj, originals, seeds in items:
             obj = make_obj()
@@ -130,6 +132,8 @@ def main() -> int:
                 pre_pen = res.pregrasp_penetration
                 row = results[name]
                 row["seconds"].extend(res.seconds.tolist())
+                row["solver_seconds"].extend(res.solver_seconds.tolist())
+                row["function_seconds"].extend(res.function_seconds.tolist())
                 row["outer"].extend(res.outer_iterations.tolist())
                 row["inner"].extend(res.inner_iterations.tolist())
                 row["pen_before"].extend(res.penetration_before.tolist())
@@ -146,6 +150,11 @@ def main() -> int:
                 s_ = np.array(row["seconds"])
                 out.update(
                     seconds_median=float(np.median(s_)), seconds_p90=float(np.percentile(s_, 90)),
+                    # means per grasp: IPOPT calls, of which NLP function evaluations; the rest
+                    # of the time is linearization, exact checks, squeeze and pregrasp
+                    seconds_mean=float(np.mean(s_)), solver_seconds_mean=float(np.mean(row["solver_seconds"])),
+                    function_seconds_mean=float(np.mean(row["function_seconds"])),
+                    ms_per_ipopt_iteration=1e3 * float(np.sum(row["solver_seconds"]) - np.sum(row["function_seconds"])) / max(1, int(np.sum(row["inner"]))),
                     outer_mean=float(np.mean(row["outer"])), inner_mean=float(np.mean(row["inner"])),
                     penetration_before_mm_max=1e3 * float(np.max(row["pen_before"])), penetration_after_mm_max=1e3 * float(np.max(row["pen_after"])),
                     pregrasp_penetration_mm_max=1e3 * float(np.max(row["pen_pregrasp"])),
@@ -175,6 +184,12 @@ def main() -> int:
                       f"{o['outer_mean']:6.2f} {o['inner_mean']:6.1f} {o['penetration_before_mm_max']:9.1f}mm {o['penetration_after_mm_max']:8.2f}mm {o['pregrasp_penetration_mm_max']:7.2f}mm")
             else:
                 print(f"  {name:10s} {100 * o['judged_success']:7.1f}%   (penetration up to {o['penetration_mm_max']:.1f} mm)")
+        for name, o in out_set["rows"].items():
+            if "seconds_mean" in o:
+                rest = o["seconds_mean"] - o["solver_seconds_mean"]
+                print(f"  {name}: mean {1e3 * o['seconds_mean']:.0f} ms per grasp = IPOPT {1e3 * (o['solver_seconds_mean'] - o['function_seconds_mean']):.0f} ms "
+                      f"({o['ms_per_ipopt_iteration']:.2f} ms per iteration) + NLP functions {1e3 * o['function_seconds_mean']:.0f} ms "
+                      f"+ linearization, checks, squeeze, pregrasp {1e3 * rest:.0f} ms")
         for name, o in out_set["rows"].items():
             if "balanced_share" in o:
                 fmt = lambda v: "—" if v is None else f"{100 * v:.1f} %"  # noqa: E731

@@ -15,6 +15,7 @@ __all__ = ["provenance"]
 _PACKAGES = ("optigrasp", "numpy", "scipy", "casadi", "pin", "coal", "mujoco", "torch", "trimesh", "coacd")
 
 
+@functools.lru_cache(maxsize=None)  # read once per process: 4 ms each, and every result records them
 def _version(dist: str) -> str | None:
     try:
         return importlib.metadata.version(dist)

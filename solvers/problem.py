@@ -40,6 +40,7 @@ import pathlib
 import shutil
 import subprocess
 import tempfile
+import time
 
 import casadi as ca
 import numpy as np
@@ -331,12 +332,15 @@ class RefineProblem:
 
     def solve(self, x0, p, lbx, ubx, lam_x0=None, lam_g0=None) -> dict:
         """One IPOPT solve (x, bounds and multipliers in physical units); returns x, multipliers,
-        objective, constraint values and IPOPT's stats."""
+        objective, constraint values, IPOPT's stats and the wall time of the call (``seconds``;
+        of which ``function_seconds`` in the NLP's function evaluations)."""
         sc = self.x_scale
         args = dict(x0=np.asarray(x0) / sc, p=p, lbx=np.asarray(lbx) / sc, ubx=np.asarray(ubx) / sc, lbg=self.lbg, ubg=self.ubg)
         if lam_x0 is not None:
             args["lam_x0"], args["lam_g0"] = np.asarray(lam_x0) * sc, lam_g0
+        t_start = time.perf_counter()
         out = self.solver(**args)
+        seconds = time.perf_counter() - t_start
         stats = self.solver.stats()
         return {
             "x": np.array(out["x"]).ravel() * sc,
@@ -347,6 +351,8 @@ class RefineProblem:
             "return_status": stats.get("return_status", "unknown"),
             "success": bool(stats.get("success", False)),
             "iterations": int(stats.get("iter_count", 0)),
+            "seconds": seconds,  # the whole IPOPT call, its function evaluations included
+            "function_seconds": float(sum(v for k, v in stats.items() if k.startswith("t_wall_nlp_"))),
         }
 
     def save_instance(self, path, x0, p, lbx, ubx) -> None:

@@ -37,6 +37,7 @@ __all__ = ["RefineResult", "Refiner", "refine", "STATUSES", "IPOPT_OK"]
 
 STATUSES = ("ok", "penetration", "solver_failed")
 IPOPT_OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Search_Direction_Becomes_Too_Small")
+_EFFORT = ("outer_iterations", "inner_iterations", "solver_seconds", "function_seconds")  # summed over a grasp's solves
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,7 +48,10 @@ class RefineResult:
     exact (coal) depths in m; ``contact_energy`` in m; ``ipopt_status`` IPOPT's last
     ``return_status``; ``seconds`` the wall time per grasp; ``grip_residual`` the net wrench
     left by the balanced squeeze's forces over their total normal force (0: the grip balances;
-    NaN where the squeeze is not balanced: ``squeeze="delta"`` or no finger touching).
+    NaN where the squeeze is not balanced: ``squeeze="delta"`` or no finger touching);
+    ``solver_seconds`` the part of ``seconds`` spent in IPOPT calls, of which
+    ``function_seconds`` in evaluating the NLP's functions and derivatives (the rest of
+    ``seconds``: linearization, exact checks, squeeze and pregrasp).
     """
 
     grasps: GraspSet
@@ -64,6 +68,8 @@ class RefineResult:
     seconds: np.ndarray
     config: RefineConfig
     grip_residual: np.ndarray | None = None
+    solver_seconds: np.ndarray | None = None
+    function_seconds: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.status)
@@ -116,13 +122,14 @@ class Refiner:
         if cfg.squeeze == "balanced" and cfg.repair_residual > 0 and best["status"] == "ok" and not best["grip_residual"] < cfg.repair_residual:
             problem, lin2 = self._repair_problem()
             rep = self._finish(self._solve(problem, lin2, prior, best["state"], best["after"], cfg.repair_max_outer), before)
-            rep["outer_iterations"] += best["outer_iterations"]
-            rep["inner_iterations"] += best["inner_iterations"]
+            for key in _EFFORT:  # both solves' effort counts
+                rep[key] += best[key]
             old, new = best["grip_residual"], rep["grip_residual"]
             if rep["status"] == "ok" and (new < old or (np.isnan(old) and np.isfinite(new))):
                 best = rep
             else:
-                best["outer_iterations"], best["inner_iterations"] = rep["outer_iterations"], rep["inner_iterations"]
+                for key in _EFFORT:
+                    best[key] = rep[key]
         best["pregrasp"], best["pregrasp_penetration"] = self.pregrasp(best["wrist_pos"], best["wrist_quat"], best["joints"])
         best["seconds"] = time.perf_counter() - t_start
         return best
@@ -142,6 +149,7 @@ class Refiner:
         x = self._x(state, pr)
         lam_x = lam_g = None
         outer = inner = 0
+        solver_seconds = function_seconds = 0.0
         ipopt_status = "not_run"
         solved_ok = False
         iterates = [[start, start_check]]  # every iterate with its exact check (None: not computed)
@@ -151,6 +159,8 @@ class Refiner:
             x_start = pr.feasible_slacks(np.clip(x, lbx, ubx), p)
             sol = pr.solve(x_start, p, lbx, ubx, lam_x, lam_g)
             inner += sol["iterations"]
+            solver_seconds += sol["seconds"]
+            function_seconds += sol["function_seconds"]
             ipopt_status = sol["return_status"]
             solved_ok = ipopt_status in IPOPT_OK
             x_new = sol["x"]
@@ -175,6 +185,7 @@ class Refiner:
         else:
             state, after = iterates[-1]
         return {"state": state, "after": after, "outer_iterations": outer, "inner_iterations": inner,
+                "solver_seconds": solver_seconds, "function_seconds": function_seconds,
                 "ipopt_status": ipopt_status, "solved_ok": solved_ok}
 
     def _finish(self, solved: dict, before) -> dict:
@@ -369,6 +380,8 @@ def _result(hand, rows: list[dict], config: RefineConfig, meta: dict | None = No
         seconds=arr(lambda r: r["seconds"]),
         config=config,
         grip_residual=arr(lambda r: r["grip_residual"]),
+        solver_seconds=arr(lambda r: r["solver_seconds"]),
+        function_seconds=arr(lambda r: r["function_seconds"]),
     )
 
 

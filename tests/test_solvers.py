@@ -261,6 +261,9 @@ def test_same_input_same_output(allegro_problem, box):
     assert list(a.status) == list(b.status)
     assert a.grasps.status.tolist() == a.status.tolist()
     assert np.all(a.pregrasp_penetration == 0.0)
+    # the time split: IPOPT calls within the grasp's time, function evaluations within them
+    assert np.all(a.function_seconds > 0) and np.all(a.function_seconds < a.solver_seconds)
+    assert np.all(a.solver_seconds < a.seconds)
 
 
 def test_min_distance_and_exact_penetration_are_the_brute_force_minimum(allegro_problem, box):
