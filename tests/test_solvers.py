@@ -223,22 +223,23 @@ def test_infeasible_start_ends_with_a_failure_status(allegro_problem):
 
 
 def test_a_free_start_never_ends_penetrating(allegro_problem, box):
-    """When every solve lands inside the object (here: forced 2 cm in), the refinement returns
-    the latest iterate that passed the exact check — the free prior — never the penetrating one."""
+    """When every solve lands inside the object (here: forced to end 2 cm nearer the box than
+    the prior, 1.5 cm inside it), the refinement returns the latest iterate that passed the exact
+    check — the free prior — never the penetrating one."""
     hand = allegro_problem.hand
     t, q, th = palm_facing(hand, 0.03, 0.005)
     # no repair solve: it would use its own (not sinking) problem
     ref = Refiner(hand, box, dataclasses.replace(allegro_problem.config, repair_residual=0.0), problem=allegro_problem)
     assert ref.linearizer.exact_check(t, q, th).penetration == 0.0
 
-    class Sinking:  # the problem, but every solve pushes the wrist 2 cm into the box
+    class Sinking:  # the problem, but every solve ends with the wrist inside the box
         def __getattr__(self, name):
             return getattr(allegro_problem, name)
 
         def solve(self, *args, **kwargs):
             out = allegro_problem.solve(*args, **kwargs)
             out["x"] = out["x"].copy()
-            out["x"][0] -= 0.02
+            out["x"][0] = -0.02  # δt along x: toward the box, from the prior
             return out
 
     ref.problem = Sinking()
