@@ -123,8 +123,10 @@ class RefineConfig:
     repair_max_outer: int = 2
     pregrasp_tries: tuple[tuple[float, float], ...] = ((0.05, 0.0), (0.05, 0.005), (0.1, 0.01), (0.2, 0.02), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
     pregrasp_path_checks: int = 3
-    trust_translation_m: float = 0.03  # 3 cm / 0.3 rad: same judged success as 2 cm / 0.2 rad, 8 % fewer IPOPT iterations
-    trust_rotation_rad: float = 0.3
+    # 3 cm / 0.3 rad: the same judged success on the Allegro seeds with 8 % fewer IPOPT
+    # iterations, but on LEAP no fewer and one more grasp left penetrating (of 60)
+    trust_translation_m: float = 0.02
+    trust_rotation_rad: float = 0.2
     trust_joint_rad: float = 0.3
     step_tolerance: float = 1.0e-3
     ipopt_tol: float = 1.0e-3
