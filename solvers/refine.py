@@ -1,7 +1,7 @@
 """Refinement of coarse grasps by the explicit NLP (see ``optigrasp.solvers.problem``).
 
-For each grasp: linearize at the current grasp, solve with IPOPT (warm-started, trust region),
-repeat until the step is below ``step_tolerance`` or ``max_outer`` linearizations (up to
+For each grasp: linearize at the current grasp, solve with IPOPT (started there, within a trust
+region), repeat until the step is below ``step_tolerance`` or ``max_outer`` linearizations (up to
 ``max_outer_recovery`` while the exact check finds penetration); then check the result with
 exact distances, not the linear model, and compute a pregrasp that is itself free of the object
 and the squeeze posture. A last iterate that still penetrates is replaced by the latest earlier
@@ -157,7 +157,7 @@ class Refiner:
             p = lin.parameters(state, prior)
             lbx, ubx = pr.x_bounds(x)
             x_start = pr.feasible_slacks(np.clip(x, lbx, ubx), p)
-            sol = pr.solve(x_start, p, lbx, ubx, lam_x, lam_g)
+            sol = pr.solve(x_start, p, lbx, ubx, *((lam_x, lam_g) if cfg.ipopt_warm_start else ()))
             inner += sol["iterations"]
             solver_seconds += sol["seconds"]
             function_seconds += sol["function_seconds"]
