@@ -1,14 +1,15 @@
 """Refinement benchmark: speed and quality of the NLP refinement on perturbed grasps.
 
-    python benchmarks/bench_refine.py [--max-grasps K] [--rows default,seed,delta,wrench] [--row NAME=JSON] [--jit] [--json]
+    python benchmarks/bench_refine.py [--max-grasps K] [--rows default,seed,delta,wrench] [--row NAME=JSON] [--jit]
+                                      [--perturbation-seed S] [--json]
 
 Coarse grasps, two sets: (1) the grasps of assets/benchmarks/allegro_validation_grasps (made
 by ``optigrasp datagen`` on 30 validation objects, seed 1; they passed the seed test) and (2)
 DexGraspBench's hand-built reference grasps (../shared/judge-cases, when present); each grasp
 perturbed once (fixed seed) by a wrist translation N(0, 1.5 cm) per axis clipped to 3 cm, a
 wrist rotation N(0, 8°) per axis and joint noise N(0, 0.1 rad) — seeds within 3 cm of the
-object. Rows: ``unrefined`` (the perturbed seeds as they are), ``default`` (RefineConfig()),
-``seed`` (DVGG's literal terms: contact energy above 2 cm, proximity, penetration constraints;
+object (``--perturbation-seed``, default 2026, fixes the draw). Rows: ``unrefined`` (the
+perturbed seeds as they are), ``default`` (RefineConfig()), ``seed`` (DVGG's literal terms: contact energy above 2 cm, proximity, penetration constraints;
 no touch or opposition term), ``delta`` (the default without the balanced squeeze and the grasp
 clearance: fingers squeeze 10° past contact), ``wrench`` (the wrench term on, the opposition term
 off), and any RefineConfig JSON given with ``--row NAME=JSON``. Figures per row:
@@ -55,6 +56,8 @@ def main() -> int:
     parser.add_argument("--judge-cases", type=pathlib.Path, default=ROOT.parent / "shared" / "judge-cases",
                         help="also refine DexGraspBench's hand-built reference grasps (perturbed the same way), if present")
     parser.add_argument("--max-grasps", type=int, default=150)
+    parser.add_argument("--perturbation-seed", type=int, default=2026,
+                        help="seed of the perturbations (another value draws an independent set of coarse grasps)")
     parser.add_argument("--row", action="append", default=[], help="NAME=JSON of RefineConfig fields")
     parser.add_argument("--rows", default="default,seed,delta,wrench", help="which of the built-in rows to run (comma-separated; '' for none)")
     parser.add_argument("--jit", action="store_true", help="compile every row's problem (RefineConfig jit=True; built once, ~30 s each)")
@@ -87,7 +90,7 @@ def main() -> int:
         rows_cfg = {name: dataclasses.replace(cfg, jit=True) for name, cfg in rows_cfg.items()}
     ds = GraspDataset(args.dataset)
     hand = load_hand(ds.hand)
-    rng = np.random.default_rng(2026)
+    rng = np.random.default_rng(args.perturbation_seed)
     set_name = "validation" if args.dataset.name.endswith("validation_grasps") else args.dataset.name
     sets = {set_name: []}
     total = 0
@@ -106,7 +109,7 @@ def main() -> int:
         from optigrasp.geometry import ObjectGeometry
 
         sets["dexgraspbench_cases"] = []
-        rng = np.random.default_rng(2027)  # its own stream: the same seeds whatever --max-grasps is
+        rng = np.random.default_rng(args.perturbation_seed + 1)  # its own stream: the same seeds whatever --max-grasps is
         for case, mesh in (("allegro_sphere", "sphere6cm.obj"), ("allegro_cyl", "cyl6x12.obj")):
             g = GraspSet.load(args.judge_cases / f"{case}.npz")
             sets["dexgraspbench_cases"].append((case, lambda m=mesh: ObjectGeometry.from_mesh(args.judge_cases / m), g, perturbed_seeds(hand, g, rng)))

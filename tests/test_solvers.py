@@ -168,6 +168,31 @@ def test_hand_5mm_inside_a_box_ends_within_epsilon(allegro_problem, box):
     assert res["status"] == "ok"
 
 
+@pytest.mark.parametrize("warm", [False, True])
+def test_ipopt_warm_start_hands_on_the_multipliers(allegro_problem, box, warm):
+    """``ipopt_warm_start=True``: every solve after the first starts from the previous one's
+    multipliers; off (the default), none is handed on. Either way the grasp ends free."""
+    hand = allegro_problem.hand
+    cfg = dataclasses.replace(allegro_problem.config, ipopt_warm_start=warm, repair_residual=0.0)
+    problem = allegro_problem if not warm else RefineProblem(hand, cfg)
+    ref = Refiner(hand, box, cfg, problem=problem)
+    handed = []
+
+    class Spy:
+        def __getattr__(self, name):
+            return getattr(problem, name)
+
+        def solve(self, *args, **kwargs):
+            handed.append(len(args) > 4 and args[4] is not None)
+            return problem.solve(*args, **kwargs)
+
+    ref.problem = Spy()
+    res = ref.refine_one(*palm_facing(hand, 0.03, -0.005))
+    assert len(handed) >= 2
+    assert handed == [False] + [warm] * (len(handed) - 1)
+    assert res["status"] == "ok" and res["after"].penetration <= cfg.epsilon_m
+
+
 def test_feasible_grasp_in_contact_stays_close(allegro_problem):
     """A wrap of a cylinder (DexGraspBench accepts it) that is free of penetration and in contact."""
     import pathlib
@@ -394,3 +419,5 @@ def test_bad_config():
         RefineConfig(pregrasp_path_checks=-1)
     with pytest.raises(InvalidConfig, match="jit"):
         RefineConfig(jit="yes")
+    with pytest.raises(InvalidConfig, match="ipopt_warm_start"):
+        RefineConfig(ipopt_warm_start=1)
