@@ -43,7 +43,9 @@ class RefineConfig:
     ``step_tolerance`` (max-norm, m and rad). IPOPT: ``ipopt_tol``, ``ipopt_constr_viol_tol``,
     ``ipopt_max_iter``, ``ipopt_mu_init``, ``ipopt_mu_strategy``; ``ipopt_warm_start``: start each
     solve from the previous linearization's multipliers (IPOPT's ``warm_start_init_point``; off,
-    the default, took 21 % fewer iterations); ``ipopt_extra``: further (option, value) pairs.
+    IPOPT computes its own: 18 % fewer iterations and 10 % less time per grasp on the benchmark,
+    but 58.5 % judged success against 60.5 % over two draws of 176 seeds); ``ipopt_extra``:
+    further (option, value) pairs.
     ``jit``: compile the problem's functions with the system C compiler (about 30 s once per hand
     and configuration, then cached; about a fifth less time per grasp, same iterates).
 
@@ -136,7 +138,7 @@ class RefineConfig:
     ipopt_max_iter: int = 60
     ipopt_mu_init: float = 0.01
     ipopt_mu_strategy: str = "adaptive"
-    ipopt_warm_start: bool = False
+    ipopt_warm_start: bool = True
     ipopt_extra: tuple[tuple[str, object], ...] = ()
     jit: bool = False
 

@@ -279,10 +279,9 @@ class RefineProblem:
             "ipopt.mumps_permuting_scaling": 0,
             "ipopt.mumps_pivot_order": 0,
             "ipopt.min_refinement_steps": 0,
-            # IPOPT's own initial point (bound push, least-squares multipliers) rather than a warm
-            # start from the previous linearization: 21 % fewer iterations per grasp on the
-            # benchmark seeds (re-linearizing moves rows between slots and changes the
-            # subproblem, and the first solve has no multipliers to start from)
+            # off: IPOPT's own initial point (bound push, least-squares multipliers) — 18 % fewer
+            # iterations per grasp on the benchmark, but 2 points less judged success over two
+            # draws of its seeds (see RefineConfig.ipopt_warm_start)
             "ipopt.warm_start_init_point": "yes" if cfg.ipopt_warm_start else "no",
             "ipopt.mu_init": cfg.ipopt_mu_init,
             "ipopt.mu_strategy": cfg.ipopt_mu_strategy,

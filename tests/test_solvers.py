@@ -170,11 +170,11 @@ def test_hand_5mm_inside_a_box_ends_within_epsilon(allegro_problem, box):
 
 @pytest.mark.parametrize("warm", [False, True])
 def test_ipopt_warm_start_hands_on_the_multipliers(allegro_problem, box, warm):
-    """``ipopt_warm_start=True``: every solve after the first starts from the previous one's
-    multipliers; off (the default), none is handed on. Either way the grasp ends free."""
+    """``ipopt_warm_start=True`` (the default): every solve after the first starts from the
+    previous one's multipliers; off, none is handed on. Either way the grasp ends free."""
     hand = allegro_problem.hand
     cfg = dataclasses.replace(allegro_problem.config, ipopt_warm_start=warm, repair_residual=0.0)
-    problem = allegro_problem if not warm else RefineProblem(hand, cfg)
+    problem = allegro_problem if warm == allegro_problem.config.ipopt_warm_start else RefineProblem(hand, cfg)
     ref = Refiner(hand, box, cfg, problem=problem)
     handed = []
 
