@@ -1,12 +1,13 @@
 """Refinement of coarse grasps by the explicit NLP (see ``optigrasp.solvers.problem``).
 
-For each grasp: linearize at the current grasp, solve with IPOPT (started there, warm-started
-from the previous solve's multipliers, within a trust region), repeat until the step is below ``step_tolerance`` or ``max_outer`` linearizations (up to
-``max_outer_recovery`` while the exact check finds penetration); then check the result with
-exact distances, not the linear model, and compute a pregrasp that is itself free of the object
-and the squeeze posture. A last iterate that still penetrates is replaced by the latest earlier
-iterate — or the prior grasp itself — that passes the exact check, if there is one: the
-refinement never returns a penetrating grasp when it has seen a free one.
+For each grasp: linearize at the current grasp, solve with IPOPT (warm-started from the previous
+solve's multipliers, within a trust region), repeat until the step is below ``step_tolerance``
+or ``max_outer`` linearizations (up to ``max_outer_recovery`` while the exact check finds
+penetration); then check the result with exact distances, not the linear model, and compute a
+pregrasp that is itself free of the object and the squeeze posture. A last iterate that still
+penetrates is replaced by the latest earlier iterate — or the prior grasp itself — that passes
+the exact check, if there is one: the refinement never returns a penetrating grasp when it has
+seen a free one.
 
 Status of a refined grasp:
 ``ok`` — IPOPT converged (or reached its acceptable level) and the exact penetration is within
