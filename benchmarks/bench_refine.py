@@ -1,14 +1,14 @@
 """Refinement benchmark: speed and quality of the NLP refinement on perturbed grasps.
 
     python benchmarks/bench_refine.py [--max-grasps K] [--rows default,seed,delta,wrench] [--row NAME=JSON] [--jit]
-                                      [--perturbation-seed S] [--json]
+                                      [--perturbation-seed S[,S...]] [--json]
 
 Coarse grasps, two sets: (1) the grasps of assets/benchmarks/allegro_validation_grasps (made
 by ``optigrasp datagen`` on 30 validation objects, seed 1; they passed the seed test) and (2)
 DexGraspBench's hand-built reference grasps (../shared/judge-cases, when present); each grasp
 perturbed once (fixed seed) by a wrist translation N(0, 1.5 cm) per axis clipped to 3 cm, a
 wrist rotation N(0, 8°) per axis and joint noise N(0, 0.1 rad) — seeds within 3 cm of the
-object (``--perturbation-seed``, default 2026, fixes the draw). Rows: ``unrefined`` (the
+object (``--perturbation-seed``, default 2026, fixes the draw; several seeds pool their draws). Rows: ``unrefined`` (the
 perturbed seeds as they are), ``default`` (RefineConfig()), ``seed`` (DVGG's literal terms: contact energy above 2 cm, proximity, penetration constraints;
 no touch or opposition term), ``delta`` (the default without the balanced squeeze and the grasp
 clearance: fingers squeeze 10° past contact), ``wrench`` (the wrench term on, the opposition term
@@ -56,8 +56,9 @@ def main() -> int:
     parser.add_argument("--judge-cases", type=pathlib.Path, default=ROOT.parent / "shared" / "judge-cases",
                         help="also refine DexGraspBench's hand-built reference grasps (perturbed the same way), if present")
     parser.add_argument("--max-grasps", type=int, default=150)
-    parser.add_argument("--perturbation-seed", type=int, default=2026,
-                        help="seed of the perturbations (another value draws an independent set of coarse grasps)")
+    parser.add_argument("--perturbation-seed", default="2026",
+                        help="seed of the perturbations (another value draws an independent set of coarse grasps); "
+                             "several, comma-separated, pool their draws")
     parser.add_argument("--row", action="append", default=[], help="NAME=JSON of RefineConfig fields")
     parser.add_argument("--rows", default="default,seed,delta,wrench", help="which of the built-in rows to run (comma-separated; '' for none)")
     parser.add_argument("--jit", action="store_true", help="compile every row's problem (RefineConfig jit=True; built once, ~30 s each)")
@@ -90,29 +91,36 @@ def main() -> int:
         rows_cfg = {name: dataclasses.replace(cfg, jit=True) for name, cfg in rows_cfg.items()}
     ds = GraspDataset(args.dataset)
     hand = load_hand(ds.hand)
-    rng = np.random.default_rng(args.perturbation_seed)
+    try:
+        draws = [int(v) for v in args.perturbation_seed.split(",")]
+    except ValueError:
+        parser.error(f"--perturbation-seed takes integers, comma-separated; got {args.perturbation_seed!r}")
     set_name = "validation" if args.dataset.name.endswith("validation_grasps") else args.dataset.name
     sets = {set_name: []}
-    total = 0
-    for obj_name in ds.objects:
-        shards = [ds.load_shard(obj_name, k) for k in ds.shard_indices(obj_name)]
-        grasp_sets = [s.grasps for s in shards if len(s.grasps)]
-        if not grasp_sets:
-            continue
-        g = GraspSet.concatenate(grasp_sets)
-        g = g.subset(slice(0, max(0, min(len(g), args.max_grasps - total))))
-        if len(g) == 0:
-            break
-        sets[set_name].append((obj_name, lambda name=obj_name: load_object(name), g, perturbed_seeds(hand, g, rng)))
-        total += len(g)
-    if ds.hand == "allegro" and (args.judge_cases / "dexgraspbench_reference.json").is_file():  # the cases are Allegro grasps
-        from optigrasp.geometry import ObjectGeometry
-
+    cases = ds.hand == "allegro" and (args.judge_cases / "dexgraspbench_reference.json").is_file()  # the cases are Allegro grasps
+    if cases:
         sets["dexgraspbench_cases"] = []
-        rng = np.random.default_rng(args.perturbation_seed + 1)  # its own stream: the same seeds whatever --max-grasps is
-        for case, mesh in (("allegro_sphere", "sphere6cm.obj"), ("allegro_cyl", "cyl6x12.obj")):
-            g = GraspSet.load(args.judge_cases / f"{case}.npz")
-            sets["dexgraspbench_cases"].append((case, lambda m=mesh: ObjectGeometry.from_mesh(args.judge_cases / m), g, perturbed_seeds(hand, g, rng)))
+    for draw in draws:  # each draw perturbs the same grasps once more; the sets pool them
+        rng = np.random.default_rng(draw)
+        total = 0
+        for obj_name in ds.objects:
+            shards = [ds.load_shard(obj_name, k) for k in ds.shard_indices(obj_name)]
+            grasp_sets = [s.grasps for s in shards if len(s.grasps)]
+            if not grasp_sets:
+                continue
+            g = GraspSet.concatenate(grasp_sets)
+            g = g.subset(slice(0, max(0, min(len(g), args.max_grasps - total))))
+            if len(g) == 0:
+                break
+            sets[set_name].append((obj_name, lambda name=obj_name: load_object(name), g, perturbed_seeds(hand, g, rng)))
+            total += len(g)
+        if cases:
+            from optigrasp.geometry import ObjectGeometry
+
+            rng = np.random.default_rng(draw + 1)  # its own stream: the same seeds whatever --max-grasps is
+            for case, mesh in (("allegro_sphere", "sphere6cm.obj"), ("allegro_cyl", "cyl6x12.obj")):
+                g = GraspSet.load(args.judge_cases / f"{case}.npz")
+                sets["dexgraspbench_cases"].append((case, lambda m=mesh: ObjectGeometry.from_mesh(args.judge_cases / m), g, perturbed_seeds(hand, g, rng)))
 
     summary = {"sets": {}}
     t_start = time.perf_counter()
@@ -146,7 +154,7 @@ def main() -> int:
                 row["judged_success"].extend(jr.success.tolist())
                 row["grip"].extend(res.grip_residual.tolist())
                 row["judged_pen_ok"].extend(((jr.penetration_depth_mm <= 1.0) & (pre_pen <= 1e-3)).tolist())
-        out_set = {"grasps": sum(len(it[2]) for it in items), "objects": len(items), "original_judged_success": float(np.mean(original_success)), "rows": {}}
+        out_set = {"grasps": sum(len(it[2]) for it in items), "objects": len({it[0] for it in items}), "original_judged_success": float(np.mean(original_success)), "rows": {}}
         for name, row in results.items():
             out = {"judged_success": float(np.mean(row["judged_success"]))}
             if row["seconds"]:
@@ -172,6 +180,7 @@ def main() -> int:
                 out["penetration_mm_max"] = 1e3 * float(np.max(row["pen_after"]))
             out_set["rows"][name] = out
         summary["sets"][set_name] = out_set
+    summary["perturbation_seeds"] = draws
     summary["configs"] = {name: cfg.to_dict() for name, cfg in rows_cfg.items()}
     summary["wall_seconds"] = time.perf_counter() - t_start
     summary["provenance"] = provenance()
@@ -179,7 +188,7 @@ def main() -> int:
         print(json.dumps(summary))
         return 0
     for set_name, out_set in summary["sets"].items():
-        print(f"{set_name}: {out_set['grasps']} perturbed grasps on {out_set['objects']} objects (the unperturbed ones: judged success {100 * out_set['original_judged_success']:.1f} %)")
+        print(f"{set_name}: {out_set['grasps']} perturbed grasps on {out_set['objects']} objects, perturbation seed(s) {','.join(map(str, draws))} (the unperturbed ones: judged success {100 * out_set['original_judged_success']:.1f} %)")
         print(f"  {'row':10s} {'success':>8s} {'pen≤1mm':>8s} {'ok':>6s} {'med s':>7s} {'p90 s':>7s} {'outer':>6s} {'ipopt':>6s} {'pen before':>11s} {'after max':>10s} {'pregrasp':>9s}")
         for name, o in out_set["rows"].items():
             if "seconds_median" in o:
