@@ -8,8 +8,9 @@ by ``optigrasp datagen`` on 30 validation objects, seed 1; they passed the seed 
 DexGraspBench's hand-built reference grasps (../shared/judge-cases, when present); each grasp
 perturbed once (fixed seed) by a wrist translation N(0, 1.5 cm) per axis clipped to 3 cm, a
 wrist rotation N(0, 8°) per axis and joint noise N(0, 0.1 rad) — seeds within 3 cm of the
-object (``--perturbation-seed``, default 2026, fixes the draw; several seeds pool their draws). Rows: ``unrefined`` (the
-perturbed seeds as they are), ``default`` (RefineConfig()), ``seed`` (DVGG's literal terms: contact energy above 2 cm, proximity, penetration constraints;
+object (``--perturbation-seed``, default 2026, fixes the draw; several seeds pool their
+draws). Rows: ``unrefined`` (the perturbed seeds as they are), ``default`` (RefineConfig()),
+``seed`` (DVGG's literal terms: contact energy above 2 cm, proximity, penetration constraints;
 no touch or opposition term), ``delta`` (the default without the balanced squeeze and the grasp
 clearance: fingers squeeze 10° past contact), ``wrench`` (the wrench term on, the opposition term
 off), and any RefineConfig JSON given with ``--row NAME=JSON``. Figures per row:
@@ -99,6 +100,8 @@ def main() -> int:
     sets = {set_name: []}
     cases = ds.hand == "allegro" and (args.judge_cases / "dexgraspbench_reference.json").is_file()  # the cases are Allegro grasps
     if cases:
+        from optigrasp.geometry import ObjectGeometry
+
         sets["dexgraspbench_cases"] = []
     for draw in draws:  # each draw perturbs the same grasps once more; the sets pool them
         rng = np.random.default_rng(draw)
@@ -115,8 +118,6 @@ def main() -> int:
             sets[set_name].append((obj_name, lambda name=obj_name: load_object(name), g, perturbed_seeds(hand, g, rng)))
             total += len(g)
         if cases:
-            from optigrasp.geometry import ObjectGeometry
-
             rng = np.random.default_rng(draw + 1)  # its own stream: the same seeds whatever --max-grasps is
             for case, mesh in (("allegro_sphere", "sphere6cm.obj"), ("allegro_cyl", "cyl6x12.obj")):
                 g = GraspSet.load(args.judge_cases / f"{case}.npz")
@@ -128,11 +129,13 @@ def main() -> int:
         results = {name: {"seconds": [], "outer": [], "inner": [], "pen_before": [], "pen_after": [], "pen_pregrasp": [], "ok": [],
                           "judged_success": [], "judged_pen_ok": [], "grip": [],
                           "solver_seconds": [], "function_seconds": []} for name in ["unrefined", *rows_cfg]}
-        original_success = []
+        original_success, judged_originals = [], set()
         for obj_name, make_obj, originals, seeds in items:
             obj = make_obj()
             judge = Judge(hand, obj)
-            original_success.extend(judge(originals).success.tolist())
+            if obj_name not in judged_originals:  # every draw perturbs the same originals
+                judged_originals.add(obj_name)
+                original_success.extend(judge(originals).success.tolist())
             r0 = judge(seeds)
             u = results["unrefined"]
             u["judged_success"].extend(r0.success.tolist())
