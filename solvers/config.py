@@ -35,10 +35,10 @@ class RefineConfig:
     per metre; a row whose point already has a plane in the link's slots with a normal within
     ``plane_dedup_cos`` (cosine) of its own is left out (many small pieces, one surface);
     self-collision between the ``self_slots`` closest non-adjacent link pairs within
-    ``activation_m``, ≥ −``self_epsilon_m``.
+    ``activation_m``, ≥ −``self_epsilon_m``, kept ``solver_margin_m`` inside it too.
 
     Outer loop: at most ``max_outer`` linearizations, continued up to ``max_outer_recovery``
-    while the exact check still finds penetration; trust region ``trust_translation_m``,
+    while the exact check still finds the hand in the object or in itself; trust region ``trust_translation_m``,
     ``trust_rotation_rad``, ``trust_joint_rad`` per iteration; stop when the step is below
     ``step_tolerance`` (max-norm, m and rad). IPOPT: ``ipopt_tol``, ``ipopt_constr_viol_tol``,
     ``ipopt_max_iter``, ``ipopt_mu_init``, ``ipopt_mu_strategy``; ``ipopt_warm_start``: start each
@@ -81,8 +81,9 @@ class RefineConfig:
     touch point plus a tangential force (decision variables) in the pyramid of μ
     ``wrench_friction``. Repair: a grasp whose balanced grip leaves a relative residual ≥
     ``repair_residual`` (0: never) is solved again from where it ended (``repair_max_outer``
-    linearizations) with ``lambda_wrench`` =
-    ``repair_lambda_wrench`` and no opposition term, and replaced if that grip balances better.
+    linearizations, up to ``repair_max_outer_recovery`` while the exact check finds penetration)
+    with ``lambda_wrench`` = ``repair_lambda_wrench`` and no opposition term, and replaced if
+    that grip balances better without leaving the hand deeper in itself.
     """
 
     contact_threshold_m: float = 0.02
@@ -125,6 +126,7 @@ class RefineConfig:
     repair_residual: float = 0.1
     repair_lambda_wrench: float = 100.0
     repair_max_outer: int = 2
+    repair_max_outer_recovery: int = 12
     pregrasp_tries: tuple[tuple[float, float], ...] = ((0.05, 0.0), (0.05, 0.005), (0.1, 0.01), (0.2, 0.02), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
     pregrasp_path_checks: int = 3
     # 3 cm / 0.3 rad: the same judged success on the Allegro seeds with 8 % fewer IPOPT
@@ -158,11 +160,11 @@ class RefineConfig:
                      "squeeze_sync_ratio"):
             if getattr(self, name) < 0:
                 raise InvalidConfig(f"{name} must be >= 0; got {getattr(self, name)}")
-        if self.solver_margin_m >= self.epsilon_m:
-            raise InvalidConfig("solver_margin_m must be smaller than epsilon_m")
+        if self.solver_margin_m >= min(self.epsilon_m, self.self_epsilon_m):
+            raise InvalidConfig("solver_margin_m must be smaller than epsilon_m and self_epsilon_m")
         if int(self.pregrasp_path_checks) < 0:
             raise InvalidConfig("pregrasp_path_checks must be >= 0")
-        for name in ("penetration_slots_per_body", "max_key_points", "max_outer", "max_outer_recovery", "ipopt_max_iter", "repair_max_outer",
+        for name in ("penetration_slots_per_body", "max_key_points", "max_outer", "max_outer_recovery", "ipopt_max_iter", "repair_max_outer", "repair_max_outer_recovery",
                      "squeeze_search_steps"):
             if int(getattr(self, name)) < 1:
                 raise InvalidConfig(f"{name} must be >= 1")

@@ -20,7 +20,7 @@ trivially satisfied), which keeps IPOPT's KKT system small.
                + λ_opp ‖Σᵢ wᵢ uᵢ‖² + λ_W (‖Σ_f F_f‖² + ‖Σ_f (p_f − c) × F_f‖²/r²)/f₀²
     subject to sᵢ ≥ dᵢ(x) − T,  sᵢ ≥ 0                           (contact energy, exact slack form)
                n_cᵀ k_c(x) − b_c + σ_c ≥ max(−ε + margin, clearance) (penetration slots)
-               a_j (n_jᵀ(p_bj(x) − p_aj(x)) + ε_self) + (1 − a_j) + σ_self,j ≥ 0   (self collision)
+               a_j (n_jᵀ(p_bj(x) − p_aj(x)) + ε_self − margin) + (1 − a_j) + σ_self,j ≥ 0   (self collision)
                θ_f − ratio θ_l = 0                                (coupled joints)
                θ within limits, σ ≥ 0, and a trust region on (δt, δω, θ)
 
@@ -219,7 +219,7 @@ class RefineProblem:
             pb_ = sum(wb[j, b] * (bodies[b][1] + bodies[b][0] @ lb[j, :].T) for b in range(nb))
             # an inactive slot reads 1 ≥ 0: a constant row exactly at its bound stalls IPOPT
             act = P["self_active"][j]
-            g_self.append(act * (ca.dot(nrm[j, :].T, pb_ - pa) + cfg.self_epsilon_m) + (1 - act) + sig_self[j])
+            g_self.append(act * (ca.dot(nrm[j, :].T, pb_ - pa) + cfg.self_epsilon_m - cfg.solver_margin_m) + (1 - act) + sig_self[j])
         g_couple = [th[c.follower] - c.ratio * th[c.leader] for c in hand.couplings]
 
         self.rows = {}

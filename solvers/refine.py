@@ -5,13 +5,15 @@ solve's multipliers, within a trust region), repeat until the step is below ``st
 or ``max_outer`` linearizations (up to ``max_outer_recovery`` while the exact check finds
 penetration); then check the result with exact distances, not the linear model, and compute a
 pregrasp that is itself free of the object and the squeeze posture. A last iterate that still
-penetrates is replaced by the latest earlier iterate — or the prior grasp itself — that passes
-the exact check, if there is one: the refinement never returns a penetrating grasp when it has
-seen a free one.
+penetrates (the object, or itself) is replaced by the latest earlier iterate — or the prior grasp
+itself — that passes the exact check, if there is one: the refinement never returns a
+penetrating grasp when it has seen a free one.
 
 Status of a refined grasp:
 ``ok`` — IPOPT converged (or reached its acceptable level) and the exact penetration is within
-``epsilon_m``; ``penetration`` — the exact check found the hand deeper than ``epsilon_m``;
+``epsilon_m`` (the self penetration within ``self_epsilon_m``); ``penetration`` — the exact
+check found the hand deeper than ``epsilon_m`` in the object or than ``self_epsilon_m`` in
+itself;
 ``solver_failed`` — IPOPT's last solve failed (its return status is kept in ``ipopt_status``)
 and the exact check did not pass.
 """
@@ -122,11 +124,14 @@ class Refiner:
         best = self._finish(self._solve(self.problem, lin, prior, prior, before), before)
         if cfg.squeeze == "balanced" and cfg.repair_residual > 0 and best["status"] == "ok" and not best["grip_residual"] < cfg.repair_residual:
             problem, lin2 = self._repair_problem()
-            rep = self._finish(self._solve(problem, lin2, prior, best["state"], best["after"], cfg.repair_max_outer), before)
+            rep = self._finish(self._solve(problem, lin2, prior, best["state"], best["after"], cfg.repair_max_outer, cfg.repair_max_outer_recovery), before)
             for key in _EFFORT:  # both solves' effort counts
                 rep[key] += best[key]
             old, new = best["grip_residual"], rep["grip_residual"]
-            if rep["status"] == "ok" and (new < old or (np.isnan(old) and np.isfinite(new))):
+            # the wrench term can buy balance with fingers pushed into one another: a repair
+            # must not leave the hand deeper in itself than it was
+            deeper = rep["after"].self_penetration > max(cfg.self_epsilon_m, best["after"].self_penetration)
+            if rep["status"] == "ok" and not deeper and (new < old or (np.isnan(old) and np.isfinite(new))):
                 best = rep
             else:
                 for key in _EFFORT:
@@ -142,10 +147,12 @@ class Refiner:
             self._repair = (problem, Linearizer(problem, self.obj))
         return self._repair
 
-    def _solve(self, pr, lin, prior: GraspState, start: GraspState, start_check, max_outer: int | None = None) -> dict:
+    def _solve(self, pr, lin, prior: GraspState, start: GraspState, start_check, max_outer: int | None = None,
+               max_recovery: int | None = None) -> dict:
         """The outer loop from ``start`` (proximity to ``prior``); returns the chosen iterate."""
         hand, cfg = self.hand, self.config
         max_outer = cfg.max_outer if max_outer is None else max_outer
+        max_recovery = max(max_outer, cfg.max_outer_recovery if max_recovery is None else max_recovery)
         state = start
         x = self._x(state, pr)
         lam_x = lam_g = None
@@ -154,7 +161,7 @@ class Refiner:
         ipopt_status = "not_run"
         solved_ok = False
         iterates = [[start, start_check]]  # every iterate with its exact check (None: not computed)
-        for outer in range(1, max(max_outer, cfg.max_outer_recovery) + 1):
+        for outer in range(1, max_recovery + 1):
             p = lin.parameters(state, prior)
             lbx, ubx = pr.x_bounds(x)
             x_start = pr.feasible_slacks(np.clip(x, lbx, ubx), p)
@@ -171,32 +178,42 @@ class Refiner:
             state = GraspState(prior.t0, prior.R0, u["dt"], u["dw"], hand.clip_joints(u["theta"]))
             after = None
             if outer >= max_outer or step < cfg.step_tolerance:
-                # done, unless the exact check still finds penetration and recovery is allowed
+                # done, unless the exact check still finds the hand in the object or in itself
+                # and recovery is allowed
                 after = lin.exact_check(state.wrist_pos, state.wrist_quat, state.theta)
             iterates.append([state, after])
-            if after is not None and (outer >= cfg.max_outer_recovery or after.penetration <= cfg.epsilon_m):
+            if after is not None and (outer >= max_recovery or self._free(after)):
                 break
-        # the last iterate, unless it penetrates: then the latest one (or the start) that does not
-        for item in reversed(iterates):
-            if item[1] is None:
-                item[1] = lin.exact_check(item[0].wrist_pos, item[0].wrist_quat, item[0].theta)
-            if item[1].penetration <= cfg.epsilon_m:
-                state, after = item
-                break
+        # the last iterate, unless it penetrates: then the latest one (or the start) free of the
+        # object and of itself, else the latest one free of the object
+        for free in (self._free, lambda check: check.penetration <= cfg.epsilon_m):
+            for item in reversed(iterates):
+                if item[1] is None:
+                    item[1] = lin.exact_check(item[0].wrist_pos, item[0].wrist_quat, item[0].theta)
+                if free(item[1]):
+                    state, after = item
+                    break
+            else:
+                continue
+            break
         else:
             state, after = iterates[-1]
         return {"state": state, "after": after, "outer_iterations": outer, "inner_iterations": inner,
                 "solver_seconds": solver_seconds, "function_seconds": function_seconds,
                 "ipopt_status": ipopt_status, "solved_ok": solved_ok}
 
+    def _free(self, check) -> bool:
+        """Whether an exact check finds the hand out of the object and out of itself."""
+        return check.penetration <= self.config.epsilon_m and check.self_penetration <= self.config.self_epsilon_m
+
     def _finish(self, solved: dict, before) -> dict:
         """Status and squeeze of a solved grasp (its pregrasp is computed once, for the grasp kept)."""
         cfg = self.config
         state, after = solved["state"], solved["after"]
         t, q, th = state.wrist_pos, state.wrist_quat, state.theta
-        if after.penetration <= cfg.epsilon_m and (solved["solved_ok"] or after.contact_energy <= before.contact_energy):
+        if self._free(after) and (solved["solved_ok"] or after.contact_energy <= before.contact_energy):
             status = "ok"
-        elif after.penetration > cfg.epsilon_m:
+        elif not self._free(after):
             status = "penetration"
         else:
             status = "solver_failed"

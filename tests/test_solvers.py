@@ -193,6 +193,65 @@ def test_ipopt_warm_start_hands_on_the_multipliers(allegro_problem, box, warm):
     assert res["status"] == "ok" and res["after"].penetration <= cfg.epsilon_m
 
 
+def crossed_fingers(hand):
+    """The palm 5 mm from the box face with the first and middle fingers abducted into each other."""
+    t, q, th = palm_facing(hand, 0.03, 0.005)
+    th = th.copy()
+    th[hand.joint_names.index("ffj0")], th[hand.joint_names.index("mfj0")] = -0.25, 0.25
+    return t, q, hand.clip_joints(th)
+
+
+def test_fingers_inside_one_another_end_apart(allegro_problem, box):
+    """Self collision is a constraint like penetration: a start with two fingers deep in each
+    other ends with them apart (within ``self_epsilon_m`` by exact distance)."""
+    hand, cfg = allegro_problem.hand, allegro_problem.config
+    res = Refiner(hand, box, problem=allegro_problem).refine_one(*crossed_fingers(hand))
+    assert res["before"].self_penetration > 0.005
+    assert res["after"].self_penetration <= cfg.self_epsilon_m
+    assert res["after"].penetration <= cfg.epsilon_m
+    assert res["status"] == "ok"
+
+
+def test_a_repair_never_pushes_fingers_into_one_another(allegro_problem, box):
+    """The repair (the wrench term) may find a better balanced grip with fingers pushed into one
+    another (here: every repair solve crosses two fingers, and such a grip is reported perfectly
+    balanced); such a repair is not taken."""
+    from optigrasp.solvers.linearize import Linearizer
+
+    hand = allegro_problem.hand
+    cfg = dataclasses.replace(allegro_problem.config, repair_residual=1e-12)  # every grasp is repaired
+    ref = Refiner(hand, box, cfg, problem=allegro_problem)
+    problem, _ = ref._repair_problem()
+    crossed = crossed_fingers(hand)[2]
+    abduction = [hand.joint_names.index("ffj0"), hand.joint_names.index("mfj0")]
+
+    class Crossing:  # the repair problem, but every solve ends with the two fingers crossed
+        def __getattr__(self, name):
+            return getattr(problem, name)
+
+        def solve(self, *args, **kwargs):
+            out = problem.solve(*args, **kwargs)
+            out["x"] = out["x"].copy()
+            out["x"][6 + np.array(abduction)] = crossed[abduction]
+            return out
+
+    spy = Crossing()
+    ref._repair = (spy, Linearizer(spy, box))
+    finish = ref._finish
+
+    def flattering_finish(solved, before):  # a crossed grasp's grip is reported perfectly balanced
+        out = finish(solved, before)
+        if out["after"].self_penetration > cfg.self_epsilon_m:
+            out["grip_residual"] = 0.0
+        return out
+
+    ref._finish = flattering_finish
+    t, q, th = palm_facing(hand, 0.03, 0.003)
+    res = ref.refine_one(t, q, th)
+    assert res["after"].self_penetration <= cfg.self_epsilon_m
+    assert res["status"] == "ok"
+
+
 def test_feasible_grasp_in_contact_stays_close(allegro_problem):
     """A wrap of a cylinder (DexGraspBench accepts it) that is free of penetration and in contact."""
     import pathlib
