@@ -149,6 +149,61 @@ def _cmd_eval(args) -> int:
     return 0
 
 
+def _refine_config(args):
+    """The RefineConfig of ``--config FILE`` (JSON of RefineConfig fields) and ``--set NAME=VALUE``."""
+    from optigrasp.errors import InvalidConfig
+    from optigrasp.solvers.config import RefineConfig
+
+    fields = {}
+    if args.config:
+        try:
+            fields = json.loads(pathlib.Path(args.config).read_text())
+        except OSError as e:
+            raise InvalidConfig(f"cannot read the config file {args.config}: {e.strerror}") from None
+        except json.JSONDecodeError as e:
+            raise InvalidConfig(f"the config file {args.config} is not JSON: {e}") from None
+        if not isinstance(fields, dict):
+            raise InvalidConfig(f"the config file {args.config} must hold a JSON object of RefineConfig fields")
+    for item in args.set:
+        name, eq, value = item.partition("=")
+        if not eq or not name:
+            raise InvalidConfig(f"--set takes NAME=VALUE; got {item!r}")
+        try:
+            fields[name] = json.loads(value)
+        except json.JSONDecodeError:
+            fields[name] = value  # a bare word, e.g. squeeze=delta
+    return RefineConfig.from_dict(fields)
+
+
+def _cmd_refine(args) -> int:
+    import numpy as np
+
+    from optigrasp.solvers.refine import refine
+
+    config = _refine_config(args)
+    grasps, hand = _load_grasps(args.grasps, args.hand)
+    obj, obj_spec = _object_geometry(args.object)
+    result = refine(hand, obj, grasps, config, workers=args.workers, progress=not args.json and sys.stderr.isatty())
+    src = pathlib.Path(args.grasps).with_suffix("")
+    out_path = result.grasps.save(args.out or src.parent / f"{src.name}.refined.npz")
+    summary = dict(result.summary(), output=str(out_path))
+    if args.json:
+        print(json.dumps(summary))
+        return 0
+    print(f"{len(result)} grasps of {hand.name} on {obj_spec} refined")
+    print(f"{'#':>4} {'status':>13} {'pen before':>10} {'pen mm':>7} {'self mm':>8} {'grip':>6} {'outer':>5} {'ipopt':>5} {'s':>6}")
+    for i in range(len(result)):
+        print(
+            f"{i:4d} {result.status[i]:>13} {1e3 * result.penetration_before[i]:10.2f} {1e3 * result.penetration[i]:7.2f} "
+            f"{1e3 * result.self_penetration[i]:8.2f} {result.grip_residual[i]:6.3f} {result.outer_iterations[i]:5d} "
+            f"{result.inner_iterations[i]:5d} {result.seconds[i]:6.3f}"
+        )
+    print(f"ok {100 * summary['ok_rate']:.1f} %; penetration max {summary['penetration_mm_max']:.2f} mm; "
+          f"{summary['seconds_median']:.3f} s per grasp (median), {np.mean(result.inner_iterations):.1f} IPOPT iterations")
+    print(f"refined grasps: {out_path}")
+    return 0
+
+
 def _cmd_render(args) -> int:
     from optigrasp.errors import InvalidGraspFile
     from optigrasp.evaluation.render import RenderConfig, render_grasp, save_png, tile_images
@@ -258,6 +313,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--json", action="store_true", help="print one JSON line of aggregates")
     p.set_defaults(func=_cmd_eval)
+
+    p = sub.add_parser("refine", help="refine grasps by the NLP (penetration-free, in contact, with pregrasp and squeeze)")
+    p.add_argument("grasps", help="a grasp file (.npz), grasps in the object's frame")
+    p.add_argument("--object", required=True, help="the object's mesh file, or the name of a bundled object")
+    p.add_argument("--hand", help="hand name (default: the one in the grasp file)")
+    p.add_argument("--out", help="grasp file to write (default: GRASPS.refined.npz beside the input)")
+    p.add_argument("--config", help="JSON file of RefineConfig fields (the others keep their defaults)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="one RefineConfig field (JSON value); repeatable, after --config")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--json", action="store_true", help="print one JSON line of aggregates")
+    p.set_defaults(func=_cmd_refine)
 
     p = sub.add_parser("render", help="picture of a grasp (or a grid of grasps) on its object")
     p.add_argument("grasps")

@@ -186,3 +186,19 @@ class RefineConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, fields: dict) -> "RefineConfig":
+        """The config of :meth:`to_dict`'s form (e.g. read from JSON; missing fields keep their
+        defaults). Unknown fields and values of the wrong kind raise InvalidConfig."""
+        if not isinstance(fields, dict):
+            raise InvalidConfig(f"a RefineConfig is given as a mapping of field names to values; got {type(fields).__name__}")
+        unknown = sorted(set(fields) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise InvalidConfig(f"unknown RefineConfig field(s): {', '.join(unknown)}")
+        try:
+            return cls(**fields)
+        except (TypeError, ValueError) as e:
+            if isinstance(e, InvalidConfig):
+                raise
+            raise InvalidConfig(f"bad RefineConfig value: {e}") from None

@@ -371,9 +371,7 @@ class RefineProblem:
         with np.load(path, allow_pickle=False) as data:
             out = {k: data[k] for k in data.files}
         out["hand"] = str(out["hand"])
-        fields = json.loads(str(out["config"]))
-        fields["ipopt_extra"] = tuple(tuple(kv) for kv in fields.get("ipopt_extra", ()))
-        out["config"] = RefineConfig(**fields)
+        out["config"] = RefineConfig.from_dict(json.loads(str(out["config"])))
         return out
 
 

@@ -46,3 +46,32 @@ def test_output_into_a_closed_pipe_is_not_an_error():
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err.decode()
     assert b"Traceback" not in err
+
+
+def test_refine_writes_the_refined_grasps(tmp_path):
+    """`optigrasp refine`: one refined grasp per input grasp, in a grasp file the judge reads."""
+    import pathlib
+    import shutil
+
+    from optigrasp import GraspSet
+
+    cases = pathlib.Path(__file__).resolve().parents[2] / "shared" / "judge-cases"
+    g = GraspSet.load(cases / "allegro_cyl.npz").subset(slice(0, 2))
+    src = g.save(tmp_path / "coarse.npz")
+    shutil.copy(cases / "cyl6x12.obj", tmp_path / "cyl.obj")
+    r = run("refine", str(src), "--object", str(tmp_path / "cyl.obj"), "--set", "max_outer=3")
+    assert r.returncode == 0, r.stderr
+    out = GraspSet.load(tmp_path / "coarse.refined.npz")
+    assert len(out) == 2 and out.hand == "allegro"
+    assert set(out.status.tolist()) <= {"ok", "penetration", "solver_failed"}
+    assert out.meta["refinement"]["config"]["max_outer"] == 3
+    assert out.pregrasp_joints.shape == out.squeeze_joints.shape == (2, 16)
+    assert "refined grasps:" in r.stdout
+
+
+def test_refine_with_a_bad_config_is_one_line(tmp_path):
+    r = run("refine", str(tmp_path / "none.npz"), "--object", "mug_v00", "--set", "lambda_foo=1")
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == ["optigrasp: error: unknown RefineConfig field(s): lambda_foo"]
+    r = run("refine", str(tmp_path / "none.npz"), "--object", "mug_v00", "--set", "max_outer")
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == ["optigrasp: error: --set takes NAME=VALUE; got 'max_outer'"]

@@ -480,3 +480,23 @@ def test_bad_config():
         RefineConfig(jit="yes")
     with pytest.raises(InvalidConfig, match="ipopt_warm_start"):
         RefineConfig(ipopt_warm_start=1)
+
+
+def test_config_from_its_dict_form():
+    cfg = RefineConfig(max_outer=3, pregrasp_tries=((0.1, 0.01),), ipopt_extra=(("max_soc", 0),))
+    assert RefineConfig.from_dict(json_roundtrip(cfg.to_dict())) == cfg
+    assert RefineConfig.from_dict({}) == RefineConfig()
+    with pytest.raises(InvalidConfig, match="unknown RefineConfig field.*lambda_foo"):
+        RefineConfig.from_dict({"lambda_foo": 1.0})
+    with pytest.raises(InvalidConfig, match="bad RefineConfig value"):
+        RefineConfig.from_dict({"epsilon_m": "small"})
+    with pytest.raises(InvalidConfig, match="mapping"):
+        RefineConfig.from_dict([("epsilon_m", 0.001)])
+    with pytest.raises(InvalidConfig, match="solver_margin_m"):
+        RefineConfig.from_dict({"self_epsilon_m": 0.0})  # the solver's margin must fit inside it
+
+
+def json_roundtrip(d):
+    import json
+
+    return json.loads(json.dumps(d))
