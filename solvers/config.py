@@ -47,7 +47,7 @@ class RefineConfig:
     but 58.5 % judged success against 60.5 % over two draws of 176 seeds); ``ipopt_extra``:
     further (option, value) pairs.
     ``jit``: compile the problem's functions with the system C compiler (about 30 s once per hand
-    and configuration, then cached; about a fifth less time per grasp, same iterates).
+    and configuration, then cached; about 15 % less time per grasp, same iterates).
 
     Pregrasp: the first of ``pregrasp_tries`` (joint opening toward the open posture, rad;
     wrist back-off along −palm normal, m) from which the way to the grasp is free of the object
