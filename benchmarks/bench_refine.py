@@ -18,7 +18,8 @@ median and 90th-percentile seconds per refined grasp on one core, outer and IPOP
 penetration before/after (exact, coal) and at the pregrasp, share of grasps with judged
 penetration ≤ 1 mm at grasp and pregrasp, and judged success (PROTOCOL.md §1, fc setting);
 where the time goes (IPOPT's own work per iteration, the NLP function evaluations, the rest);
-for rows with the balanced squeeze, judged success of the grasps whose grip balances and of the others.
+for rows with the balanced squeeze, judged success of the grasps whose grip balances and of the others;
+the judge's failure modes per row.
 """
 
 import os
@@ -127,7 +128,7 @@ def main() -> int:
     t_start = time.perf_counter()
     for set_name, items in sets.items():
         results = {name: {"seconds": [], "outer": [], "inner": [], "pen_before": [], "pen_after": [], "pen_pregrasp": [], "ok": [],
-                          "judged_success": [], "judged_pen_ok": [], "grip": [],
+                          "judged_success": [], "judged_pen_ok": [], "grip": [], "failure": [],
                           "solver_seconds": [], "function_seconds": []} for name in ["unrefined", *rows_cfg]}
         original_success, judged_originals = [], set()
         for obj_name, make_obj, originals, seeds in items:
@@ -139,6 +140,7 @@ def main() -> int:
             r0 = judge(seeds)
             u = results["unrefined"]
             u["judged_success"].extend(r0.success.tolist())
+            u["failure"].extend(r0.failure.tolist())
             u["pen_after"].extend((r0.penetration_depth_mm / 1e3).tolist())
             for name, cfg in rows_cfg.items():
                 res = Refiner(hand, obj, cfg)(seeds)
@@ -155,11 +157,15 @@ def main() -> int:
                 row["pen_pregrasp"].extend(pre_pen.tolist())
                 row["ok"].extend((res.status == "ok").tolist())
                 row["judged_success"].extend(jr.success.tolist())
+                row["failure"].extend(jr.failure.tolist())
                 row["grip"].extend(res.grip_residual.tolist())
                 row["judged_pen_ok"].extend(((jr.penetration_depth_mm <= 1.0) & (pre_pen <= 1e-3)).tolist())
         out_set = {"grasps": sum(len(it[2]) for it in items), "objects": len({it[0] for it in items}), "original_judged_success": float(np.mean(original_success)), "rows": {}}
         for name, row in results.items():
-            out = {"judged_success": float(np.mean(row["judged_success"]))}
+            out = {"judged_success": float(np.mean(row["judged_success"])),
+                   # the judge's failure modes: initial_penetration (hand in the object or in
+                   # itself at the pregrasp), dropped (the object moved or turned too far)
+                   "failures": {f: row["failure"].count(f) for f in sorted(set(row["failure"]) - {""})}}
             if row["seconds"]:
                 s_ = np.array(row["seconds"])
                 out.update(
@@ -199,6 +205,8 @@ def main() -> int:
                       f"{o['outer_mean']:6.2f} {o['inner_mean']:6.1f} {o['penetration_before_mm_max']:9.1f}mm {o['penetration_after_mm_max']:8.2f}mm {o['pregrasp_penetration_mm_max']:7.2f}mm")
             else:
                 print(f"  {name:10s} {100 * o['judged_success']:7.1f}%   (penetration up to {o['penetration_mm_max']:.1f} mm)")
+        for name, o in out_set["rows"].items():
+            print(f"  {name}: judged failures " + (", ".join(f"{f} {n}" for f, n in o["failures"].items()) or "none"))
         for name, o in out_set["rows"].items():
             if "seconds_mean" in o:
                 rest = o["seconds_mean"] - o["solver_seconds_mean"]
