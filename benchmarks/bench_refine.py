@@ -1,7 +1,7 @@
 """Refinement benchmark: speed and quality of the NLP refinement on perturbed grasps.
 
     python benchmarks/bench_refine.py [--max-grasps K] [--rows default,seed,delta,wrench] [--row NAME=JSON] [--jit]
-                                      [--perturbation-seed S[,S...]] [--json]
+                                      [--perturbation-seed S[,S...]] [--judge-workers N] [--json]
 
 Coarse grasps, two sets: (1) the grasps of assets/benchmarks/allegro_validation_grasps (made
 by ``optigrasp datagen`` on 30 validation objects, seed 1; they passed the seed test) and (2)
@@ -64,12 +64,14 @@ def main() -> int:
     parser.add_argument("--row", action="append", default=[], help="NAME=JSON of RefineConfig fields")
     parser.add_argument("--rows", default="default,seed,delta,wrench", help="which of the built-in rows to run (comma-separated; '' for none)")
     parser.add_argument("--jit", action="store_true", help="compile every row's problem (RefineConfig jit=True; built once, ~30 s each)")
+    parser.add_argument("--judge-workers", type=int, default=1,
+                        help="processes for judging (the refinement itself, and its timing, stay on one core; the verdicts do not depend on it)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
     from optigrasp import GraspSet, load_hand
     from optigrasp.dataset import GraspDataset
-    from optigrasp.evaluation.judge import Judge
+    from optigrasp.evaluation.judge import Judge, judge as judge_many
     from optigrasp.objects import load_object
     from optigrasp.provenance import provenance
     from optigrasp.solvers.config import RefineConfig
@@ -133,7 +135,10 @@ def main() -> int:
         original_success, judged_originals = [], set()
         for obj_name, make_obj, originals, seeds in items:
             obj = make_obj()
-            judge = Judge(hand, obj)
+            if args.judge_workers > 1:
+                judge = lambda g, obj=obj: judge_many(hand, obj, g, workers=args.judge_workers)  # noqa: E731
+            else:
+                judge = Judge(hand, obj)
             if obj_name not in judged_originals:  # every draw perturbs the same originals
                 judged_originals.add(obj_name)
                 original_success.extend(judge(originals).success.tolist())
