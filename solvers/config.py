@@ -198,7 +198,7 @@ class RefineConfig:
             raise InvalidConfig(f"unknown RefineConfig field(s): {', '.join(unknown)}")
         try:
             return cls(**fields)
-        except (TypeError, ValueError) as e:
-            if isinstance(e, InvalidConfig):
-                raise
+        except InvalidConfig:
+            raise
+        except (TypeError, ValueError) as e:  # e.g. a string where a number belongs
             raise InvalidConfig(f"bad RefineConfig value: {e}") from None

@@ -2,9 +2,9 @@
 
 For each grasp: linearize at the current grasp, solve with IPOPT (warm-started from the previous
 solve's multipliers, within a trust region), repeat until the step is below ``step_tolerance``
-or ``max_outer`` linearizations (up to ``max_outer_recovery`` while the exact check finds
-penetration); then check the result with exact distances, not the linear model, and compute a
-pregrasp that is itself free of the object and the squeeze posture. A last iterate that still
+or ``max_outer`` linearizations (up to ``max_outer_recovery`` while the exact check finds the
+hand in the object or in itself); then check the result with exact distances, not the linear
+model, and compute a pregrasp that is itself free of the object and the squeeze posture. A last iterate that still
 penetrates (the object, or itself) is replaced by the latest earlier iterate — or the prior grasp
 itself — that passes the exact check, if there is one: the refinement never returns a
 penetrating grasp when it has seen a free one.
@@ -114,7 +114,7 @@ class Refiner:
         With ``config.repair_residual`` > 0, a grasp whose balanced squeeze leaves a grip
         residual at or above it is solved once more from where it ended, with the wrench term
         on (``repair_lambda_wrench``, opposition off); the repaired grasp replaces it if it is
-        fine by the exact check and its grip balances better.
+        fine by the exact check, leaves the hand no deeper in itself and its grip balances better.
         """
         t_start = time.perf_counter()
         hand, cfg, lin = self.hand, self.config, self.linearizer
@@ -185,19 +185,14 @@ class Refiner:
             if after is not None and (outer >= max_recovery or self._free(after)):
                 break
         # the last iterate, unless it penetrates: then the latest one (or the start) free of the
-        # object and of itself, else the latest one free of the object
-        for free in (self._free, lambda check: check.penetration <= cfg.epsilon_m):
-            for item in reversed(iterates):
-                if item[1] is None:
-                    item[1] = lin.exact_check(item[0].wrist_pos, item[0].wrist_quat, item[0].theta)
-                if free(item[1]):
-                    state, after = item
-                    break
-            else:
-                continue
-            break
-        else:
-            state, after = iterates[-1]
+        # object and of itself, else the latest one free of the object (checks computed lazily)
+        def check(item):
+            if item[1] is None:
+                item[1] = lin.exact_check(item[0].wrist_pos, item[0].wrist_quat, item[0].theta)
+            return item[1]
+
+        state, after = (next((it for it in reversed(iterates) if self._free(check(it))), None)
+                        or next((it for it in reversed(iterates) if check(it).penetration <= cfg.epsilon_m), iterates[-1]))
         return {"state": state, "after": after, "outer_iterations": outer, "inner_iterations": inner,
                 "solver_seconds": solver_seconds, "function_seconds": function_seconds,
                 "ipopt_status": ipopt_status, "solved_ok": solved_ok}
