@@ -480,6 +480,8 @@ def test_bad_config():
         RefineConfig(jit="yes")
     with pytest.raises(InvalidConfig, match="ipopt_warm_start"):
         RefineConfig(ipopt_warm_start=1)
+    with pytest.raises(InvalidConfig, match="repair_max_outer_recovery"):
+        RefineConfig(repair_max_outer_recovery=0)
 
 
 def test_config_from_its_dict_form():
