@@ -253,9 +253,7 @@ class Linearizer:
         hand, cfg = self.hand, self.config
         poses = hand.geom_poses(wrist_pos, wrist_quat, joints)
         pen = max(0.0, -self._min_distance(poses, cutoff=0.0))
-        selfp = 0.0
-        for row in self._self_distances(poses, cutoff=0.0)[:1]:
-            selfp = max(selfp, -row[0])
+        selfp = self._self_penetration(poses)
         d = self.obj.query(hand.contact_points(wrist_pos, wrist_quat, joints)).distance
         pads = np.array([d[idx].min() for idx in self.pad_points])
         return ExactCheck(
@@ -265,6 +263,15 @@ class Linearizer:
             contact_distance=d,
             pad_distance=pads,
         )
+
+    def self_penetration(self, wrist_pos, wrist_quat, joints) -> float:
+        """Deepest overlap (m, ≥ 0) of two links of ``self.pairs`` (different fingers, or a finger
+        and the palm) at a grasp."""
+        return self._self_penetration(self.hand.geom_poses(wrist_pos, wrist_quat, joints))
+
+    def _self_penetration(self, poses) -> float:
+        rows = self._self_distances(poses, cutoff=0.0)  # sorted: the first is the deepest
+        return max(0.0, -rows[0][0]) if rows else 0.0
 
     def min_distance(self, wrist_pos, wrist_quat, joints, cutoff: float = 0.05) -> float:
         """Smallest signed distance of any hand geom to the object (m; negative: penetration),

@@ -305,8 +305,9 @@ class Refiner:
 
     def pregrasp(self, t, q, th):
         """The pregrasp and its penetration (m, ≥ 0): the first candidate from which the way to
-        the grasp is free of the object, else the free candidate whose way penetrates least,
-        else the least penetrating candidate.
+        the grasp is free of the object and whose fingers are no deeper in one another than the
+        grasp's (or ``self_epsilon_m``); else the best by (penetration, the way's penetration,
+        self penetration beyond the grasp's), compared in that order.
 
         Candidates (``config.pregrasp_tries``) open the closing joints toward the open posture
         and back the wrist off along −palm normal, by increasing amounts. The way is checked at
@@ -317,6 +318,9 @@ class Refiner:
         hand, lin, cfg = self.hand, self.linearizer, self.config
         n = hand.palm_normal_world(t, q, th)
         alphas = np.linspace(0.0, 1.0, cfg.pregrasp_path_checks + 2)[1:-1]  # the candidate and the grasp left out
+        # opening a finger that sits at the self-collision limit can take it past: a candidate is
+        # held to the grasp's own self penetration, not to zero
+        allowed = max(cfg.self_epsilon_m, lin.self_penetration(t, q, th))
         best, best_key = None, None
         for opening, backoff in cfg.pregrasp_tries:
             step = np.clip(hand.open_posture - th, -opening, opening)
@@ -326,10 +330,10 @@ class Refiner:
             if pen == 0:
                 for a in alphas:
                     way = max(way, -lin.min_distance((1 - a) * cand[0] + a * t, slerp(cand[1], q, a), (1 - a) * cand[2] + a * th))
-            key = (pen, way)
+            key = (pen, way, max(0.0, lin.self_penetration(*cand) - allowed))
             if best_key is None or key < best_key:
                 best, best_key = (cand, pen), key
-            if key == (0.0, 0.0):
+            if key == (0.0, 0.0, 0.0):
                 break
         return best
 

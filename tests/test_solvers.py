@@ -414,6 +414,31 @@ def test_pregrasp_way_to_the_grasp_is_checked(allegro_problem, box):
     np.testing.assert_allclose(pos, t - tries[1][1] * n, atol=1e-12)
 
 
+def test_pregrasp_keeps_fingers_out_of_one_another(allegro_problem, box):
+    """A free pregrasp candidate whose opened fingers overlap each other beyond what the grasp
+    itself has is passed over for the next one; the grasp's own self contact is allowed."""
+    hand = allegro_problem.hand
+    t, q, th = palm_facing(hand, 0.03, 0.01)
+    ref = Refiner(hand, box, problem=allegro_problem)
+    tries = ref.config.pregrasp_tries
+    n = hand.palm_normal_world(t, q, th)
+
+    def fake_self_penetration(wrist_pos, wrist_quat, joints, grasp=0.0, first=0.004):
+        # 4 mm at the first candidate (no back-off, fingers opened), ``grasp`` elsewhere
+        if np.allclose(wrist_pos, t) and np.allclose(joints, th):
+            return grasp
+        return first if np.allclose(wrist_pos, t - tries[0][1] * n) else grasp
+
+    ref.linearizer.self_penetration = fake_self_penetration
+    (pos, _, _), pen = ref.pregrasp(t, q, th)
+    assert pen == 0.0
+    np.testing.assert_allclose(pos, t - tries[1][1] * n, atol=1e-12)  # the second candidate
+    # a grasp already 5 mm in itself: the first candidate (4 mm) is no worse, and is taken
+    ref.linearizer.self_penetration = lambda *a: fake_self_penetration(*a, grasp=0.005)
+    (pos, _, _), _ = ref.pregrasp(t, q, th)
+    np.testing.assert_allclose(pos, t - tries[0][1] * n, atol=1e-12)
+
+
 def test_a_solve_can_be_saved_and_reproduced(allegro_problem, linearized, tmp_path):
     pr = allegro_problem
     ref, state, p, _ = linearized
