@@ -38,10 +38,11 @@ class RefineConfig:
     ``activation_m``, ≥ −``self_epsilon_m``, kept ``solver_margin_m`` inside it too.
 
     Outer loop: at most ``max_outer`` linearizations, continued up to ``max_outer_recovery``
-    while the exact check still finds the hand in the object or in itself; trust region ``trust_translation_m``,
-    ``trust_rotation_rad``, ``trust_joint_rad`` per iteration; stop when the step is below
-    ``step_tolerance`` (max-norm, m and rad). IPOPT: ``ipopt_tol``, ``ipopt_constr_viol_tol``,
-    ``ipopt_max_iter``, ``ipopt_mu_init``, ``ipopt_mu_strategy``; ``ipopt_warm_start``: start each
+    while the exact check still finds the hand in the object or in itself; trust region
+    ``trust_translation_m``, ``trust_rotation_rad``, ``trust_joint_rad`` per iteration; stop
+    when the step is below ``step_tolerance`` (max-norm, m and rad). IPOPT: ``ipopt_tol``,
+    ``ipopt_constr_viol_tol``, ``ipopt_max_iter``, ``ipopt_mu_init``, ``ipopt_mu_strategy``;
+    ``ipopt_warm_start``: start each
     solve from the previous linearization's multipliers (IPOPT's ``warm_start_init_point``; off,
     IPOPT computes its own: 18 % fewer iterations and 10 % less time per grasp on the benchmark,
     but 58.5 % judged success against 60.5 % over two draws of 176 seeds); ``ipopt_extra``:

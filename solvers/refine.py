@@ -4,10 +4,10 @@ For each grasp: linearize at the current grasp, solve with IPOPT (warm-started f
 solve's multipliers, within a trust region), repeat until the step is below ``step_tolerance``
 or ``max_outer`` linearizations (up to ``max_outer_recovery`` while the exact check finds the
 hand in the object or in itself); then check the result with exact distances, not the linear
-model, and compute a pregrasp that is itself free of the object and the squeeze posture. A last iterate that still
-penetrates (the object, or itself) is replaced by the latest earlier iterate — or the prior grasp
-itself — that passes the exact check, if there is one: the refinement never returns a
-penetrating grasp when it has seen a free one.
+model, and compute a pregrasp that is itself free of the object and the squeeze posture. A last
+iterate that still penetrates (the object, or itself) is replaced by the latest earlier iterate
+— or the prior grasp itself — that passes the exact check, if there is one: the refinement never
+returns a penetrating grasp when it has seen a free one.
 
 Status of a refined grasp:
 ``ok`` — IPOPT converged (or reached its acceptable level) and the exact penetration is within
@@ -206,10 +206,10 @@ class Refiner:
         cfg = self.config
         state, after = solved["state"], solved["after"]
         t, q, th = state.wrist_pos, state.wrist_quat, state.theta
-        if self._free(after) and (solved["solved_ok"] or after.contact_energy <= before.contact_energy):
-            status = "ok"
-        elif not self._free(after):
+        if not self._free(after):
             status = "penetration"
+        elif solved["solved_ok"] or after.contact_energy <= before.contact_energy:
+            status = "ok"
         else:
             status = "solver_failed"
         squeeze, forces, contact = self._squeeze(t, q, th)
