@@ -16,7 +16,7 @@ points fixed in two links with their normal and an activity flag. Slots are fill
 most critical rows at every linearization (the problem has a fixed size; unused slots are
 trivially satisfied), which keeps IPOPT's KKT system small.
 
-    minimise   λ_CE Σᵢ sᵢ + λ_touch Σᵢ wᵢ ((dᵢ − gap)/σ_d)² + λ_D (‖δt‖²/σ_t² + ‖δω‖²/σ_ω² + ‖θ−θ₀‖²/σ_θ²) + λ_σ (Σ σ + Σ σ_self)
+    minimise   λ_CE Σᵢ sᵢ + λ_touch Σ_f (Σ_{i∈f} wᵢ (dᵢ − gap)/σ_d)² + λ_D (‖δt‖²/σ_t² + ‖δω‖²/σ_ω² + ‖θ−θ₀‖²/σ_θ²) + λ_σ (Σ σ + Σ σ_self)
                + λ_opp ‖Σᵢ wᵢ uᵢ‖² + λ_W (‖Σ_f F_f‖² + ‖Σ_f (p_f − c) × F_f‖²/r²)/f₀²
     subject to sᵢ ≥ dᵢ(x) − T,  sᵢ ≥ 0                           (contact energy, exact slack form)
                n_cᵀ k_c(x) − b_c + σ_c ≥ max(−ε + margin, clearance) (penetration slots)
@@ -159,7 +159,11 @@ class RefineProblem:
         # objective terms
         theta0 = P["theta0"]
         energy = ca.sum1(s_ce)
-        touch = ca.sum1(P["touch_weight"] * ((d - cfg.touch_gap_m) / cfg.touch_scale_m) ** 2)
+        # the touch weights select one candidate per finger (0 or 1, see the linearizer): the
+        # term squares each finger's weighted gap, which for such weights is Σᵢ wᵢ ((dᵢ − gap)/σ)²,
+        # with F outer products in its Hessian instead of N
+        touch = sum(((sum(P["touch_weight"][int(i)] * (d[int(i)] - cfg.touch_gap_m) for i in idx) / cfg.touch_scale_m) ** 2
+                    for idx in self.finger_points if len(idx)), ca.SX(0))
         proximity = (
             ca.sumsqr(dt) / cfg.proximity_scale_m**2
             + ca.sumsqr(dw) / cfg.proximity_scale_rad**2
@@ -172,11 +176,22 @@ class RefineProblem:
         # candidates (one normalization per finger keeps the Hessian small)
         oc = P["object_center"]
         tw = P["touch_weight"]
+
+        def weighted_point(weights, idx):
+            # Σᵢ wᵢ pᵢ(x) over candidates idx, summed per link first (Σ wᵢ t_b + R_b Σ wᵢ cᵢ):
+            # the same sum, with a link's kinematics entering once rather than once per point
+            out = ca.SX.zeros(3, 1)
+            for b in np.unique(cand.body[idx]):
+                on_b = [int(i) for i in idx if cand.body[i] == b]
+                Rb, tb = bodies[int(b)]
+                out += sum(weights[i] for i in on_b) * tb + Rb @ sum(weights[i] * ca.DM(cand.pos[i]) for i in on_b)
+            return out
+
         balance = ca.SX.zeros(3, 1)
         for idx in self.finger_points:
             if len(idx):
                 wk = sum(tw[int(i)] for i in idx)
-                rk = sum(tw[int(i)] * pts[int(i)] for i in idx) - wk * oc
+                rk = weighted_point(tw, idx) - wk * oc
                 balance += wk * rk / ca.sqrt(ca.sumsqr(rk) + 1e-6)
         opposition = ca.sumsqr(balance)
         # wrench: each active finger pushes at its touch point with f_min along the inward
@@ -188,7 +203,7 @@ class RefineProblem:
         ft2 = ca.reshape(P["finger_t2"], 3, F).T
         net_f, net_tau = ca.SX.zeros(3, 1), ca.SX.zeros(3, 1)
         for k in range(F):
-            pk = sum((sel[k, int(i)] * pts[int(i)] for i in self.finger_points[k]), ca.SX.zeros(3, 1))
+            pk = weighted_point(sel[k, :], self.finger_points[k]) if len(self.finger_points[k]) else ca.SX.zeros(3, 1)
             fk = -cfg.wrench_force_n * fn[k, :].T
             if W:
                 fk += friction[2 * k] * ft1[k, :].T + friction[2 * k + 1] * ft2[k, :].T
@@ -215,11 +230,12 @@ class RefineProblem:
         lb = ca.reshape(P["self_point_b"], 3, S).T
         nrm = ca.reshape(P["self_normal"], 3, S).T
         for j in range(S):
-            pa = sum(wa[j, b] * (bodies[b][1] + bodies[b][0] @ la[j, :].T) for b in range(nb))
-            pb_ = sum(wb[j, b] * (bodies[b][1] + bodies[b][0] @ lb[j, :].T) for b in range(nb))
+            # p_b − p_a of the two witness points (one-hot body weights) as one sum over the
+            # links rather than two: a third fewer instructions in the constraint Jacobian
+            rel = sum((wb[j, b] - wa[j, b]) * bodies[b][1] + bodies[b][0] @ (wb[j, b] * lb[j, :].T - wa[j, b] * la[j, :].T) for b in range(nb))
             # an inactive slot reads 1 ≥ 0: a constant row exactly at its bound stalls IPOPT
             act = P["self_active"][j]
-            g_self.append(act * (ca.dot(nrm[j, :].T, pb_ - pa) + cfg.self_epsilon_m - cfg.solver_margin_m) + (1 - act) + sig_self[j])
+            g_self.append(act * (ca.dot(nrm[j, :].T, rel) + cfg.self_epsilon_m - cfg.solver_margin_m) + (1 - act) + sig_self[j])
         g_couple = [th[c.follower] - c.ratio * th[c.leader] for c in hand.couplings]
 
         self.rows = {}
