@@ -367,8 +367,10 @@ class ObjectGeometry:
 
         box = self.piece_box_distances(T[:3, 3]) if box_distances is None else box_distances
         bound = box - reach  # lower bounds of the distances
-        order = np.argsort(bound)
         best = (np.inf, None, None, None, -1)
+        if not bound.min(initial=np.inf) <= cutoff:  # every piece is beyond the cutoff
+            return best
+        order = np.argsort(bound)
         Tc = None
         for k in order:
             if bound[k] > cutoff or bound[k] >= best[0]:

@@ -313,9 +313,12 @@ class HandModel:
 
     def geom_poses(self, wrist_pos, wrist_quat, joints) -> np.ndarray:
         """(G, 4, 4) object-frame poses of the collision geoms, in the order of ``geoms``."""
-        T = self.body_poses(wrist_pos, wrist_quat, joints)
+        return self.geom_poses_of(self.body_poses(wrist_pos, wrist_quat, joints))
+
+    def geom_poses_of(self, body_poses: np.ndarray) -> np.ndarray:
+        """(G, 4, 4) poses of the collision geoms given the (nb, 4, 4) poses of the bodies."""
         body, local = self._geom_in_body
-        return T[body] @ local
+        return body_poses[body] @ local
 
     def casadi_contact_points(self):
         """CasADi Function (wrist_pos, wrist_quat, joints) -> (N, 3) contact candidate points."""

@@ -19,6 +19,7 @@ distances, independently of the linear model.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import mujoco
 import numpy as np
@@ -40,17 +41,23 @@ class GraspState:
     dw: np.ndarray
     theta: np.ndarray
 
-    @property
+    # computed once per state (the outer loop reads them many times), read-only
+    @functools.cached_property
     def wrist_pos(self) -> np.ndarray:
-        return self.t0 + self.dt
+        return _frozen(self.t0 + self.dt)
 
-    @property
+    @functools.cached_property
     def wrist_rot(self) -> np.ndarray:
-        return self.R0 @ rotvec_to_matrix(self.dw)
+        return _frozen(self.R0 @ rotvec_to_matrix(self.dw))
 
-    @property
+    @functools.cached_property
     def wrist_quat(self) -> np.ndarray:
-        return matrix_to_quat(self.wrist_rot)
+        return _frozen(matrix_to_quat(self.wrist_rot))
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,8 +125,35 @@ class Linearizer:
         # per finger with contact candidates: the indices of those that may be its touch point
         self.pad_points = [idx for idx in problem.finger_points if len(idx)]
         self.center = obj.mass_properties().center_of_mass if obj.mesh is not None else obj.surface_points.mean(0)
+        self._memo: dict = {}  # the last grasps' kinematics and surface query (see _at)
 
     # ------------------------------------------------------------------ geometry at a grasp
+
+    _MEMO_SIZE = 8
+
+    def _at(self, wrist_pos, wrist_quat, joints, query: bool = True):
+        """(body poses, geom poses, contact candidate points, their surface query or None) at a
+        grasp.
+
+        The outer loop asks for the same grasp more than once (its exact check, then its
+        linearization): the last few are kept, keyed by the exact bytes of the grasp; the surface
+        query is made when first asked for.
+        """
+        t, q, th = (np.asarray(v, dtype=float) for v in (wrist_pos, wrist_quat, joints))
+        key = (t.tobytes(), q.tobytes(), th.tobytes())
+        hit = self._memo.get(key)
+        if hit is None:
+            hand = self.hand
+            body_T = hand.body_poses(t, q, th)
+            c = hand.contact_candidates
+            points = np.einsum("nij,nj->ni", body_T[c.body, :3, :3], c.pos) + body_T[c.body, :3, 3]
+            hit = [body_T, hand.geom_poses_of(body_T), points, None]
+            if len(self._memo) >= self._MEMO_SIZE:
+                self._memo.pop(next(iter(self._memo)))  # the oldest
+            self._memo[key] = hit
+        if query and hit[3] is None:
+            hit[3] = self.obj.query(hit[2])
+        return tuple(hit)
 
     def _geom_piece_distances(self, poses, cutoff):
         """For every geom: sorted list of (d, witness on geom, witness on piece, normal geom→piece)."""
@@ -162,14 +196,9 @@ class Linearizer:
     def parameters(self, state: GraspState, prior: GraspState) -> np.ndarray:
         """The parameter vector of the problem linearized at ``state`` (prior: the initial grasp)."""
         hand, cfg, pr = self.hand, self.config, self.problem
-        q = state.wrist_quat
-        body_T = hand.body_poses(state.wrist_pos, q, state.theta)
-        poses = np.stack([body_T[g.body] @ g.pose_in_body() for g in hand.geoms])
-        c = hand.contact_candidates
-        points = np.einsum("nij,nj->ni", body_T[c.body, :3, :3], c.pos) + body_T[c.body, :3, 3]
-        query = self.obj.query(points)
+        body_T, poses, points, query = self._at(state.wrist_pos, state.wrist_quat, state.theta)
         dist = query.distance
-        touch = np.zeros(len(c))
+        touch = np.zeros(len(points))
         for idx in self.pad_points:
             touch[idx[np.argmin(dist[idx])]] = 1.0
 
@@ -250,11 +279,11 @@ class Linearizer:
 
     def exact_check(self, wrist_pos, wrist_quat, joints) -> ExactCheck:
         """Exact penetration, self penetration and contact energy at a grasp."""
-        hand, cfg = self.hand, self.config
-        poses = hand.geom_poses(wrist_pos, wrist_quat, joints)
+        cfg = self.config
+        _, poses, _, query = self._at(wrist_pos, wrist_quat, joints)
         pen = max(0.0, -self._min_distance(poses, cutoff=0.0))
         selfp = self._self_penetration(poses)
-        d = self.obj.query(hand.contact_points(wrist_pos, wrist_quat, joints)).distance
+        d = query.distance
         pads = np.array([d[idx].min() for idx in self.pad_points])
         return ExactCheck(
             penetration=pen,
@@ -267,7 +296,7 @@ class Linearizer:
     def self_penetration(self, wrist_pos, wrist_quat, joints) -> float:
         """Deepest overlap (m, ≥ 0) of two links of ``self.pairs`` (different fingers, or a finger
         and the palm) at a grasp."""
-        return self._self_penetration(self.hand.geom_poses(wrist_pos, wrist_quat, joints))
+        return self._self_penetration(self._at(wrist_pos, wrist_quat, joints, query=False)[1])
 
     def _self_penetration(self, poses) -> float:
         rows = self._self_distances(poses, cutoff=0.0)  # sorted: the first is the deepest
@@ -276,7 +305,7 @@ class Linearizer:
     def min_distance(self, wrist_pos, wrist_quat, joints, cutoff: float = 0.05) -> float:
         """Smallest signed distance of any hand geom to the object (m; negative: penetration),
         or inf when every geom is farther than ``cutoff``."""
-        return self._min_distance(self.hand.geom_poses(wrist_pos, wrist_quat, joints), cutoff)
+        return self._min_distance(self._at(wrist_pos, wrist_quat, joints, query=False)[1], cutoff)
 
     def _min_distance(self, poses, cutoff: float) -> float:
         box = self.obj.piece_box_distances(poses[:, :3, 3])

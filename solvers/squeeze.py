@@ -78,12 +78,18 @@ def grasp_contacts(hand, obj, wrist_pos, wrist_quat, joints, reach: np.ndarray, 
     return bodies, finger, points, normals
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a × b of two 3-vectors: ``np.cross``'s arithmetic without its overhead (it is called
+    thousands of times per refined grasp)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def tangents(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors completing the unit ``normal`` to an orthonormal frame."""
     a = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    t1 = np.cross(normal, a)
+    t1 = _cross(normal, a)
     t1 /= np.linalg.norm(t1)
-    return t1, np.cross(normal, t1)
+    return t1, _cross(normal, t1)
 
 
 def cone_edges(normal: np.ndarray, mu: float, k: int) -> np.ndarray:
@@ -140,7 +146,7 @@ def point_jacobians(hand, wrist_pos, wrist_quat, joints, bodies, points) -> np.n
             if j >= 0:
                 axis = T[k, :3, :3] @ tree.joint_axis[j]
                 anchor = T[k, :3, :3] @ tree.joint_anchor[j] + T[k, :3, 3]
-                J[i, :, j] = np.cross(axis, p - anchor)
+                J[i, :, j] = _cross(axis, p - anchor)
             k = int(tree.parent[k])
     return J
 
