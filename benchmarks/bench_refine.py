@@ -1,6 +1,6 @@
 """Refinement benchmark: speed and quality of the NLP refinement on perturbed grasps.
 
-    python benchmarks/bench_refine.py [--max-grasps K] [--rows default,seed,delta,wrench] [--row NAME=JSON] [--jit]
+    python benchmarks/bench_refine.py [--max-grasps K] [--rows default,seed,delta,wrench] [--row NAME=JSON] [--no-jit]
                                       [--perturbation-seed S[,S...]] [--judge-workers N] [--json]
 
 Coarse grasps, two sets: (1) the grasps of assets/benchmarks/allegro_validation_grasps (made
@@ -63,7 +63,8 @@ def main() -> int:
                              "several, comma-separated, pool their draws")
     parser.add_argument("--row", action="append", default=[], help="NAME=JSON of RefineConfig fields")
     parser.add_argument("--rows", default="default,seed,delta,wrench", help="which of the built-in rows to run (comma-separated; '' for none)")
-    parser.add_argument("--jit", action="store_true", help="compile every row's problem (RefineConfig jit=True; built once, ~30 s each)")
+    parser.add_argument("--no-jit", action="store_true",
+                        help="evaluate every row's NLP functions interpreted (RefineConfig jit=False; by default they are compiled, ~25 s once per row, then cached)")
     parser.add_argument("--judge-workers", type=int, default=1,
                         help="processes for judging (the refinement itself, and its timing, stay on one core; the verdicts do not depend on it)")
     parser.add_argument("--json", action="store_true")
@@ -91,8 +92,9 @@ def main() -> int:
     for spec in args.row:
         name, js = spec.split("=", 1)
         rows_cfg[name] = RefineConfig(**json.loads(js))
-    if args.jit:
-        rows_cfg = {name: dataclasses.replace(cfg, jit=True) for name, cfg in rows_cfg.items()}
+    if args.no_jit:
+        rows_cfg = {name: dataclasses.replace(cfg, jit=False) for name, cfg in rows_cfg.items()}
+    compiled = {}  # per row: whether its NLP functions ran compiled
     ds = GraspDataset(args.dataset)
     hand = load_hand(ds.hand)
     try:
@@ -148,7 +150,9 @@ def main() -> int:
             u["failure"].extend(r0.failure.tolist())
             u["pen_after"].extend((r0.penetration_depth_mm / 1e3).tolist())
             for name, cfg in rows_cfg.items():
-                res = Refiner(hand, obj, cfg)(seeds)
+                refiner = Refiner(hand, obj, cfg)
+                compiled[name] = refiner.problem.compiled
+                res = refiner(seeds)
                 jr = judge(res.grasps)
                 pre_pen = res.pregrasp_penetration
                 row = results[name]
@@ -196,6 +200,7 @@ def main() -> int:
         summary["sets"][set_name] = out_set
     summary["perturbation_seeds"] = draws
     summary["configs"] = {name: cfg.to_dict() for name, cfg in rows_cfg.items()}
+    summary["compiled"] = compiled
     summary["wall_seconds"] = time.perf_counter() - t_start
     summary["provenance"] = provenance()
     if args.json:
@@ -215,7 +220,7 @@ def main() -> int:
         for name, o in out_set["rows"].items():
             if "seconds_mean" in o:
                 rest = o["seconds_mean"] - o["solver_seconds_mean"]
-                print(f"  {name}: mean {1e3 * o['seconds_mean']:.0f} ms per grasp = IPOPT {1e3 * (o['solver_seconds_mean'] - o['function_seconds_mean']):.0f} ms "
+                print(f"  {name} ({'compiled' if compiled.get(name) else 'interpreted'} functions): mean {1e3 * o['seconds_mean']:.0f} ms per grasp = IPOPT {1e3 * (o['solver_seconds_mean'] - o['function_seconds_mean']):.0f} ms "
                       f"({o['ms_per_ipopt_iteration']:.2f} ms per iteration) + NLP functions {1e3 * o['function_seconds_mean']:.0f} ms "
                       f"+ linearization, checks, squeeze, pregrasp {1e3 * rest:.0f} ms")
         for name, o in out_set["rows"].items():

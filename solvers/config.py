@@ -43,12 +43,17 @@ class RefineConfig:
     when the step is below ``step_tolerance`` (max-norm, m and rad). IPOPT: ``ipopt_tol``,
     ``ipopt_constr_viol_tol``, ``ipopt_max_iter``, ``ipopt_mu_init``, ``ipopt_mu_strategy``;
     ``ipopt_warm_start``: start each
-    solve from the previous linearization's multipliers (IPOPT's ``warm_start_init_point``; off,
-    IPOPT computes its own: 18 % fewer iterations and 10 % less time per grasp on the benchmark,
-    but 58.5 % judged success against 60.5 % over two draws of 176 seeds); ``ipopt_extra``:
-    further (option, value) pairs.
-    ``jit``: compile the problem's functions with the system C compiler (about 30 s once per hand
-    and configuration, then cached; about 15 % less time per grasp, same iterates).
+    solve after the first from the previous linearization's multipliers (IPOPT's
+    ``warm_start_init_point``; off, IPOPT computes its own: 18 % fewer iterations and 10 % less
+    time per grasp on the benchmark, but 58.5 % judged success against 60.5 % over two draws of
+    176 seeds). The first solve of a grasp (and of its repair) has no multipliers to start from
+    and always starts from IPOPT's own initial point. ``ipopt_extra``: further (option, value)
+    pairs.
+    ``jit``: compile the problem's functions with the system C compiler (about 25 s once per hand
+    and configuration, then cached; about 15 % less time per grasp, bitwise the same iterates):
+    ``"auto"`` (default) compiles when a compiler is found and the environment variable
+    ``OPTIGRASP_JIT`` is not ``0``, else evaluates the functions interpreted; ``True`` compiles
+    or raises CompilerUnavailable; ``False`` never compiles.
 
     Pregrasp: the first of ``pregrasp_tries`` (joint opening toward the open posture, rad;
     wrist back-off along −palm normal, m) from which the way to the grasp is free of the object
@@ -143,7 +148,7 @@ class RefineConfig:
     ipopt_mu_strategy: str = "adaptive"
     ipopt_warm_start: bool = True
     ipopt_extra: tuple[tuple[str, object], ...] = ()
-    jit: bool = False
+    jit: bool | str = "auto"
 
     def __post_init__(self):
         object.__setattr__(self, "ipopt_extra", tuple(tuple(kv) for kv in self.ipopt_extra))  # hashable
@@ -175,9 +180,10 @@ class RefineConfig:
             raise InvalidConfig(f"squeeze must be 'balanced' or 'delta'; got {self.squeeze!r}")
         if int(self.squeeze_cone_edges) < 3:
             raise InvalidConfig("squeeze_cone_edges must be >= 3")
-        for name in ("jit", "ipopt_warm_start"):
-            if not isinstance(getattr(self, name), bool):
-                raise InvalidConfig(f"{name} must be True or False; got {getattr(self, name)!r}")
+        if not isinstance(self.ipopt_warm_start, bool):
+            raise InvalidConfig(f"ipopt_warm_start must be True or False; got {self.ipopt_warm_start!r}")
+        if not (isinstance(self.jit, bool) or self.jit == "auto"):
+            raise InvalidConfig(f"jit must be True, False or 'auto'; got {self.jit!r}")
         if self.ipopt_mu_strategy not in ("adaptive", "monotone"):
             raise InvalidConfig("ipopt_mu_strategy must be 'adaptive' or 'monotone'")
         if not -1.0 <= self.plane_dedup_cos <= 1.0:

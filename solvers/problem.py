@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import os
 import pathlib
 import shutil
@@ -53,6 +54,8 @@ from optigrasp.kinematics.casadi_fk import body_transforms, rotvec_matrix
 from optigrasp.solvers.config import RefineConfig
 
 __all__ = ["RefineProblem", "ParameterLayout"]
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -295,17 +298,32 @@ class RefineProblem:
             "ipopt.mumps_permuting_scaling": 0,
             "ipopt.mumps_pivot_order": 0,
             "ipopt.min_refinement_steps": 0,
-            # off: IPOPT's own initial point (bound push, least-squares multipliers) — 18 % fewer
-            # iterations per grasp on the benchmark, but 2 points less judged success over two
-            # draws of its seeds (see RefineConfig.ipopt_warm_start)
-            "ipopt.warm_start_init_point": "yes" if cfg.ipopt_warm_start else "no",
             "ipopt.mu_init": cfg.ipopt_mu_init,
             "ipopt.mu_strategy": cfg.ipopt_mu_strategy,
         }
         opts.update({f"ipopt.{k}": v for k, v in cfg.ipopt_extra})
-        self.solver = ca.nlpsol("refine", "ipopt", {"x": xs, "p": p, "f": f_s, "g": g_s}, opts)
-        if cfg.jit:
-            self.solver = _compiled(self.solver, opts)
+        # two solvers of the same NLP: a solve given multipliers starts from them (IPOPT's
+        # warm_start_init_point, with RefineConfig.ipopt_warm_start); one without them, e.g. the
+        # first of a grasp, from IPOPT's own initial point (bound push, least-squares
+        # multipliers), which takes 15.6 instead of 18.8 iterations on average
+        cold = {**opts, "ipopt.warm_start_init_point": "no"}
+        warm = {**opts, "ipopt.warm_start_init_point": "yes" if cfg.ipopt_warm_start else "no"}
+        nlp = {"x": xs, "p": p, "f": f_s, "g": g_s}
+        self.cold_solver = ca.nlpsol("refine", "ipopt", nlp, cold)
+        library = None
+        if cfg.jit is True:
+            library = _compiled(self.cold_solver, hand.name)
+        elif cfg.jit == "auto" and os.environ.get("OPTIGRASP_JIT", "1") != "0":
+            try:
+                library = _compiled(self.cold_solver, hand.name)
+            except CompilerUnavailable as e:
+                log.warning("refinement functions stay interpreted (about 15 %% slower per grasp): %s", e)
+        self.compiled = library is not None  # whether the functions run as machine code
+        if library is not None:
+            self.cold_solver = ca.nlpsol("refine", "ipopt", library, cold)
+            self.solver = ca.nlpsol("refine", "ipopt", library, warm)
+        else:
+            self.solver = ca.nlpsol("refine", "ipopt", nlp, warm)
 
     # ------------------------------------------------------------------ helpers
 
@@ -355,12 +373,14 @@ class RefineProblem:
         of which ``function_seconds`` in the NLP's function evaluations)."""
         sc = self.x_scale
         args = dict(x0=np.asarray(x0) / sc, p=p, lbx=np.asarray(lbx) / sc, ubx=np.asarray(ubx) / sc, lbg=self.lbg, ubg=self.ubg)
+        solver = self.cold_solver
         if lam_x0 is not None:
             args["lam_x0"], args["lam_g0"] = np.asarray(lam_x0) * sc, lam_g0
+            solver = self.solver
         t_start = time.perf_counter()
-        out = self.solver(**args)
+        out = solver(**args)
         seconds = time.perf_counter() - t_start
-        stats = self.solver.stats()
+        stats = solver.stats()
         return {
             "x": np.array(out["x"]).ravel() * sc,
             "lam_x": np.array(out["lam_x"]).ravel() / sc,
@@ -391,7 +411,9 @@ class RefineProblem:
         return out
 
 
-JIT_FLAGS = ("-O1", "-fPIC", "-shared")  # -O1: about 30 s to build the Allegro problem here
+# -O1: about 25 s to build the Allegro problem here; no contraction into fused multiply-adds, so
+# that the compiled functions round exactly as the interpreted ones on every machine
+JIT_FLAGS = ("-O1", "-ffp-contract=off", "-fPIC", "-shared")
 
 
 def compiled_problem_dir() -> pathlib.Path:
@@ -400,12 +422,12 @@ def compiled_problem_dir() -> pathlib.Path:
     return user_cache_dir("refine")
 
 
-def _compiled(solver, opts: dict):
-    """The same IPOPT solver with its NLP functions (objective, constraints, their derivatives
-    and the Lagrangian Hessian) compiled to machine code: CasADi generates the C source, the
-    system compiler (``$CC``, else ``cc``) builds it once, and the library is kept under
-    :func:`compiled_problem_dir` by the SHA-256 of the source, so later processes load it in
-    milliseconds. The iterates are those of the interpreted functions."""
+def _compiled(solver, label: str = "") -> str:
+    """The path of a shared library of ``solver``'s NLP functions (objective, constraints, their
+    derivatives and the Lagrangian Hessian) compiled to machine code, for ``ca.nlpsol``: CasADi
+    generates the C source, the system compiler (``$CC``, else ``cc``) builds it once, and the
+    library is kept under :func:`compiled_problem_dir` by the SHA-256 of the source, so later
+    processes load it in milliseconds. The iterates are those of the interpreted functions."""
     with tempfile.TemporaryDirectory(prefix="optigrasp-refine-") as tmp:
         # the source ``solver.generate_dependencies`` writes (into the working directory), here
         # written into ``tmp``: the NLP and the derivative functions IPOPT calls
@@ -420,7 +442,9 @@ def _compiled(solver, opts: dict):
         if not target.is_file():
             compiler = os.environ.get("CC", "cc")
             if shutil.which(compiler) is None:
-                raise CompilerUnavailable(f"RefineConfig(jit=True) needs a C compiler; {compiler!r} is not on PATH (set CC, or use jit=False)")
+                raise CompilerUnavailable(f"compiling the refinement problem needs a C compiler; {compiler!r} is not on PATH (set CC, or use jit=False)")
+            # a warning, so that the first use does not sit silent for half a minute
+            log.warning("compiling the %s refinement problem (once per hand and configuration, about 25 s; jit=False skips it)", label)
             target.parent.mkdir(parents=True, exist_ok=True)
             built = pathlib.Path(tmp) / "refine_nlp.so"
             run = subprocess.run([compiler, *JIT_FLAGS, str(source), "-o", str(built), "-lm"], capture_output=True, text=True)
@@ -429,4 +453,4 @@ def _compiled(solver, opts: dict):
             partial = target.with_suffix(f".{os.getpid()}.part")
             shutil.copyfile(built, partial)
             os.replace(partial, target)  # atomic: a concurrent process sees the whole library or none
-    return ca.nlpsol("refine", "ipopt", str(target), opts)
+    return str(target)

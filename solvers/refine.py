@@ -407,8 +407,6 @@ _WORKER: dict = {}
 
 def _worker_run(indices):
     st = _WORKER
-    if "refiner" not in st:
-        st["refiner"] = Refiner(st["hand"], st["obj"], st["config"])
     g = st["grasps"]
     return [st["refiner"].refine_one(g.wrist_pos[i], g.wrist_quat[i], g.joints[i]) for i in indices]
 
@@ -428,7 +426,8 @@ def refine(hand, obj, grasps: GraspSet, config: RefineConfig | None = None, work
     k = len(grasps)
     chunks = [list(range(a, min(a + 4, k))) for a in range(0, k, 4)]
     _WORKER.clear()
-    _WORKER.update(hand=hand, obj=obj, config=config, grasps=grasps)
+    # built (and compiled, with jit) once here; the forked workers inherit it
+    _WORKER.update(refiner=Refiner(hand, obj, config), grasps=grasps)
     rows: list = [None] * k
     try:
         with multiprocessing.get_context("fork").Pool(workers) as pool:

@@ -9,6 +9,10 @@ import tempfile
 os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering on machines without a display
 # Convex pieces computed by tests go to a throwaway cache, not the user's.
 os.environ["OPTIGRASP_CACHE_DIR"] = tempfile.mkdtemp(prefix="optigrasp-test-cache-")
+# The suite builds refinement problems in many configurations, each of which RefineConfig's
+# jit="auto" would compile (about 25 s): here they stay interpreted. Compiled and interpreted
+# functions give bitwise the same iterates (tests/test_solvers.py compiles one to check).
+os.environ.setdefault("OPTIGRASP_JIT", "0")
 
 import numpy as np
 import pytest

@@ -454,26 +454,34 @@ def test_a_solve_can_be_saved_and_reproduced(allegro_problem, linearized, tmp_pa
 
 
 @pytest.mark.slow
-def test_a_compiled_problem_solves_like_the_interpreted_one(allegro_problem, linearized):
-    """jit=True: the compiled functions give the same iterates; the library is built once and
-    the next problem loads it from the cache."""
+def test_a_compiled_problem_solves_like_the_interpreted_one(allegro_problem, linearized, monkeypatch):
+    """jit=True: the compiled functions give bitwise the same iterates; the library is built
+    once and the next problem loads it from the cache, as jit="auto" does when allowed."""
     import time
 
     from optigrasp.solvers.problem import compiled_problem_dir
 
     pr = allegro_problem
+    assert not pr.compiled  # the suite runs with OPTIGRASP_JIT=0 (conftest)
     compiled = RefineProblem(pr.hand, dataclasses.replace(pr.config, jit=True))
+    assert compiled.compiled
     ref, state, p, _ = linearized
     x0 = pr.feasible_slacks(ref._x(state), p)
     lbx, ubx = pr.x_bounds(x0)
-    a, b = pr.solve(x0, p, lbx, ubx), compiled.solve(x0, p, lbx, ubx)
-    np.testing.assert_allclose(b["x"], a["x"], rtol=0, atol=1e-10)
-    assert a["iterations"] == b["iterations"] and a["return_status"] == b["return_status"]
+    lam = ()
+    for _ in range(2):  # the first solve of a grasp, then one warm-started from its multipliers
+        a, b = pr.solve(x0, p, lbx, ubx, *lam), compiled.solve(x0, p, lbx, ubx, *lam)
+        np.testing.assert_array_equal(b["x"], a["x"])
+        np.testing.assert_array_equal(b["lam_g"], a["lam_g"])
+        assert a["iterations"] == b["iterations"] and a["return_status"] == b["return_status"]
+        lam = (a["lam_x"], a["lam_g"])
     libraries = list(compiled_problem_dir().glob("refine_*.so"))
     assert len(libraries) == 1
+    monkeypatch.setenv("OPTIGRASP_JIT", "1")
     t = time.perf_counter()
-    RefineProblem(pr.hand, dataclasses.replace(pr.config, jit=True))
-    assert time.perf_counter() - t < 10.0  # loaded, not rebuilt (a build takes ~30 s)
+    auto = RefineProblem(pr.hand, dataclasses.replace(pr.config, jit="auto"))
+    assert time.perf_counter() - t < 10.0  # loaded, not rebuilt (a build takes ~25 s)
+    assert auto.compiled
     assert list(compiled_problem_dir().glob("refine_*.so")) == libraries
 
 
@@ -484,6 +492,19 @@ def test_a_missing_compiler_is_a_clear_error(allegro_problem, monkeypatch, tmp_p
     monkeypatch.setenv("CC", "no-such-compiler")
     with pytest.raises(CompilerUnavailable, match="no-such-compiler"):
         RefineProblem(allegro_problem.hand, dataclasses.replace(allegro_problem.config, jit=True))
+
+
+def test_without_a_compiler_auto_stays_interpreted(allegro_problem, monkeypatch, tmp_path, caplog):
+    """jit="auto" (the default) never fails for want of a compiler: it warns and evaluates the
+    functions interpreted, with the same iterates."""
+    monkeypatch.setenv("OPTIGRASP_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("CC", "no-such-compiler")
+    monkeypatch.setenv("OPTIGRASP_JIT", "1")
+    with caplog.at_level("WARNING", logger="optigrasp.solvers.problem"):
+        pr = RefineProblem(allegro_problem.hand, dataclasses.replace(allegro_problem.config, jit="auto"))
+    assert not pr.compiled
+    assert "no-such-compiler" in caplog.text
+    assert not list(tmp_path.rglob("*.so"))
 
 
 def test_bad_config():
@@ -503,6 +524,8 @@ def test_bad_config():
         RefineConfig(pregrasp_path_checks=-1)
     with pytest.raises(InvalidConfig, match="jit"):
         RefineConfig(jit="yes")
+    with pytest.raises(InvalidConfig, match="jit"):
+        RefineConfig(jit=1)
     with pytest.raises(InvalidConfig, match="ipopt_warm_start"):
         RefineConfig(ipopt_warm_start=1)
     with pytest.raises(InvalidConfig, match="repair_max_outer_recovery"):
