@@ -126,6 +126,9 @@ class Linearizer:
         self.pad_points = [idx for idx in problem.finger_points if len(idx)]
         self.center = obj.mass_properties().center_of_mass if obj.mesh is not None else obj.surface_points.mean(0)
         self._memo: dict = {}  # the last grasps' kinematics and surface query (see _at)
+        self._slots: dict = {}  # body -> its penetration slot indices
+        for c, b in enumerate(problem.pen_slot_body):
+            self._slots.setdefault(int(b), []).append(c)
 
     # ------------------------------------------------------------------ geometry at a grasp
 
@@ -207,37 +210,41 @@ class Linearizer:
         # separating plane of the piece (coal witness point and normal; the piece lies behind
         # it) with the geom's witness point — its row is exact to first order — and the geom's
         # key points (box corners, capsule ends), which guard against rotations; ranked by value
-        rows = []
+        value, body, point, normal, offset = [], [], [], [], []
         for gi, pairs in enumerate(self._geom_piece_distances(poses, cfg.activation_m)):
             geom = hand.geoms[gi]
             Tb = body_T[geom.body]
-            keys_world = pr.key_points[gi] @ Tb[:3, :3].T + Tb[:3, 3]
+            keys = pr.key_points[gi]
+            keys_world = keys @ Tb[:3, :3].T + Tb[:3, 3]
             for d, p1, p2, n in pairs:
-                normal = -n  # from the piece to the geom
-                base = float(normal @ p2)
-                rows.append((d, geom.body, Tb[:3, :3].T @ (p1 - Tb[:3, 3]), normal, base))
-                offset = base + float(pr.key_radius[gi])
-                values = keys_world @ normal - offset
-                for k in range(len(keys_world)):
-                    rows.append((float(values[k]), geom.body, pr.key_points[gi][k], normal, offset))
-        rows.sort(key=lambda r: r[0])
+                nrm = -n  # from the piece to the geom
+                base = float(nrm @ p2)
+                off = base + float(pr.key_radius[gi])
+                value += [[d], keys_world @ nrm - off]
+                point += [(Tb[:3, :3].T @ (p1 - Tb[:3, 3]))[None], keys]
+                normal.append(np.broadcast_to(nrm, (len(keys) + 1, 3)))
+                offset += [[base], np.full(len(keys), off)]
+                body.append(np.full(len(keys) + 1, geom.body))
         pen_point = np.zeros((C, 3))
         pen_normal, pen_offset = np.zeros((C, 3)), np.full(C, -1.0)  # an unused slot: 0 ≥ −1 always holds
-        free = {}  # body -> its slot indices not yet used
-        for c, b in enumerate(pr.pen_slot_body):
-            free.setdefault(int(b), []).append(c)
-        chosen: dict = {}  # body -> [(point, normal)] in its slots
-        for _, body, point, normal, offset in rows:  # most critical rows first, per link
-            slots = free.get(int(body))
-            if not slots:
-                continue
-            # a link touching many small pieces gets nearly parallel planes for the same point
-            # (within 0.1 mm): the first, the strictest here, stands for them all
-            if any(normal @ n2 > cfg.plane_dedup_cos and np.sum((point - p2) ** 2) < 1e-8 for p2, n2 in chosen.get(int(body), ())):
-                continue
-            c = slots.pop(0)
-            pen_point[c], pen_normal[c], pen_offset[c] = point, normal, offset
-            chosen.setdefault(int(body), []).append((point, normal))
+        if value:
+            value, body, point = np.concatenate(value), np.concatenate(body), np.concatenate(point)
+            normal, offset = np.concatenate(normal), np.concatenate(offset)
+            order = np.argsort(value, kind="stable")  # most critical rows first
+            body_sorted = body[order]
+            for b, slots in self._slots.items():  # each link fills its own slots, in that order
+                slots = list(slots)
+                chosen = []  # (point, normal) in the link's slots
+                for r in order[body_sorted == b]:
+                    if not slots:
+                        break
+                    # a link touching many small pieces gets nearly parallel planes for the same
+                    # point (within 0.1 mm): the first, the strictest here, stands for them all
+                    if any(normal[r] @ n2 > cfg.plane_dedup_cos and np.sum((point[r] - p2) ** 2) < 1e-8 for p2, n2 in chosen):
+                        continue
+                    c = slots.pop(0)
+                    pen_point[c], pen_normal[c], pen_offset[c] = point[r], normal[r], offset[r]
+                    chosen.append((point[r], normal[r]))
 
         # wrench term: per finger its touch point (the candidate nearest the surface), that
         # point's surface normal and tangents; active when within ``wrench_active_m``
