@@ -342,8 +342,17 @@ class ObjectGeometry:
         """(N,) True where points lie inside some convex piece (within ``tol`` m)."""
         p = np.atleast_2d(np.asarray(points, dtype=float))
         inside = np.zeros(len(p), dtype=bool)
-        for piece in self.pieces:
-            inside |= piece.contains(p, tol)
+        # a piece is tested only on the points not yet found inside and within its bounding box
+        # (grown by tol, and by 1 nm against rounding; with tol > 0 the grown halfspaces reach
+        # farther than tol past sharp corners, so every point is tested then)
+        margin = 1e-9 + tol
+        for k, piece in enumerate(self.pieces):
+            test = ~inside
+            if tol <= 0:
+                test &= np.all((p >= self._piece_lo[k] - margin) & (p <= self._piece_hi[k] + margin), axis=1)
+            idx = np.flatnonzero(test)
+            if len(idx):
+                inside[idx] = piece.contains(p[idx], tol)
         return inside
 
     def piece_box_distances(self, points) -> np.ndarray:
