@@ -316,7 +316,7 @@ class RefineProblem:
         elif cfg.jit == "auto" and os.environ.get("OPTIGRASP_JIT", "1") != "0":
             try:
                 library = _compiled(self.cold_solver, hand.name)
-            except CompilerUnavailable as e:
+            except (CompilerUnavailable, OSError) as e:  # no compiler, or no writable cache
                 log.warning("refinement functions stay interpreted (about 15 %% slower per grasp): %s", e)
         self.compiled = library is not None  # whether the functions run as machine code
         if library is not None:
@@ -443,9 +443,9 @@ def _compiled(solver, label: str = "") -> str:
             compiler = os.environ.get("CC", "cc")
             if shutil.which(compiler) is None:
                 raise CompilerUnavailable(f"compiling the refinement problem needs a C compiler; {compiler!r} is not on PATH (set CC, or use jit=False)")
+            target.parent.mkdir(parents=True, exist_ok=True)  # where it will be kept, before the work
             # a warning, so that the first use does not sit silent for half a minute
             log.warning("compiling the %s refinement problem (once per hand and configuration, about 25 s; jit=False skips it)", label)
-            target.parent.mkdir(parents=True, exist_ok=True)
             built = pathlib.Path(tmp) / "refine_nlp.so"
             run = subprocess.run([compiler, *JIT_FLAGS, str(source), "-o", str(built), "-lm"], capture_output=True, text=True)
             if run.returncode != 0:

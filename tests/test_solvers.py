@@ -507,6 +507,17 @@ def test_without_a_compiler_auto_stays_interpreted(allegro_problem, monkeypatch,
     assert not list(tmp_path.rglob("*.so"))
 
 
+def test_without_a_writable_cache_auto_stays_interpreted(allegro_problem, monkeypatch, tmp_path, caplog):
+    blocked = tmp_path / "not-a-directory"
+    blocked.write_text("")
+    monkeypatch.setenv("OPTIGRASP_CACHE_DIR", str(blocked))  # the library could not be kept
+    monkeypatch.setenv("OPTIGRASP_JIT", "1")
+    with caplog.at_level("WARNING", logger="optigrasp.solvers.problem"):
+        pr = RefineProblem(allegro_problem.hand, dataclasses.replace(allegro_problem.config, jit="auto"))
+    assert not pr.compiled
+    assert "interpreted" in caplog.text
+
+
 def test_bad_config():
     with pytest.raises(InvalidConfig):
         RefineConfig(epsilon_m=0.0005, solver_margin_m=0.001)
