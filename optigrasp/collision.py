@@ -7,6 +7,7 @@ a mesh geom enters as the convex hull of its compiled vertices, as MuJoCo collid
 from __future__ import annotations
 
 import dataclasses
+import threading
 
 import coal
 import mujoco
@@ -16,7 +17,7 @@ from scipy.spatial import ConvexHull
 from optigrasp.errors import UnsupportedHandModel
 from optigrasp.rotations import quat_to_matrix
 
-__all__ = ["HandGeom", "hand_geoms", "coal_convex", "coal_transform", "signed_distance", "IDENTITY"]
+__all__ = ["HandGeom", "hand_geoms", "coal_convex", "coal_transform", "signed_distance", "signed_distance_value", "IDENTITY"]
 
 _GT = mujoco.mjtGeom
 _REQUESTS: dict[float, coal.DistanceRequest] = {}  # read-only after creation, one per tolerance
@@ -86,6 +87,26 @@ def signed_distance(shape1, T1, shape2, T2, tolerance: float = 1e-8):
     misreports depth for about 30 % of sphere centres inside the cylinder (−19.6 mm for a true
     −11.1 mm); it is exact whenever the centre is outside.
     """
+    res = coal.DistanceResult()
+    d = coal.distance(shape1, coal_transform(T1), shape2, coal_transform(T2), _request(tolerance), res)
+    return float(d), np.array(res.getNearestPoint1()), np.array(res.getNearestPoint2()), np.array(res.normal)
+
+
+_RESULT = threading.local()  # one reusable DistanceResult per thread, for signed_distance_value
+
+
+def signed_distance_value(shape1, T1, shape2, T2, tolerance: float = 1e-8) -> float:
+    """The distance of :func:`signed_distance` alone (the same value), without the witness
+    points: a reused (cleared) result object saves half the call's overhead, which counts in
+    loops of thousands of queries."""
+    res = getattr(_RESULT, "res", None)
+    if res is None:
+        res = _RESULT.res = coal.DistanceResult()
+    res.clear()  # coal keeps the smallest distance a result has seen
+    return float(coal.distance(shape1, coal_transform(T1), shape2, coal_transform(T2), _request(tolerance), res))
+
+
+def _request(tolerance: float) -> coal.DistanceRequest:
     req = _REQUESTS.get(tolerance)
     if req is None:
         req = coal.DistanceRequest()
@@ -93,9 +114,7 @@ def signed_distance(shape1, T1, shape2, T2, tolerance: float = 1e-8):
         req.gjk_tolerance = tolerance
         req.epa_tolerance = tolerance
         _REQUESTS[tolerance] = req
-    res = coal.DistanceResult()
-    d = coal.distance(shape1, coal_transform(T1), shape2, coal_transform(T2), req, res)
-    return float(d), np.array(res.getNearestPoint1()), np.array(res.getNearestPoint2()), np.array(res.normal)
+    return req
 
 
 def hand_geoms(model: mujoco.MjModel, body_index: dict[int, int]) -> list[HandGeom]:

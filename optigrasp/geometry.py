@@ -362,7 +362,7 @@ class ObjectGeometry:
         gap = np.maximum(0.0, np.maximum(self._piece_lo - c, c - self._piece_hi))
         return np.sqrt(np.einsum("...i,...i->...", gap, gap))
 
-    def shape_distance(self, shape, T: np.ndarray, reach: float, cutoff: float = np.inf, box_distances=None):
+    def shape_distance(self, shape, T: np.ndarray, reach: float, cutoff: float = np.inf, box_distances=None, witness: bool = True):
         """Smallest signed distance of a coal ``shape`` at pose ``T`` to the convex pieces.
 
         Pieces whose bounding box is farther than ``reach`` (the shape's bounding radius about its
@@ -370,9 +370,10 @@ class ObjectGeometry:
         beat the best distance found (nearest boxes first). Returns (distance m, point on the
         shape, point on the object, unit normal from shape to object, piece index), or
         (inf, None, None, None, -1) when every piece was skipped. ``box_distances``: the
-        shape origin's :meth:`piece_box_distances`, when already computed.
+        shape origin's :meth:`piece_box_distances`, when already computed. ``witness=False``:
+        the distance and piece only (points and normal None), the same distance in less time.
         """
-        from optigrasp.collision import IDENTITY, coal_transform, signed_distance
+        from optigrasp.collision import IDENTITY, coal_transform, signed_distance, signed_distance_value
 
         box = self.piece_box_distances(T[:3, 3]) if box_distances is None else box_distances
         bound = box - reach  # lower bounds of the distances
@@ -385,7 +386,10 @@ class ObjectGeometry:
             if bound[k] > cutoff or bound[k] >= best[0]:
                 break
             Tc = coal_transform(T) if Tc is None else Tc
-            d, p1, p2, n = signed_distance(shape, Tc, self.pieces[k].shape, IDENTITY)
+            if witness:
+                d, p1, p2, n = signed_distance(shape, Tc, self.pieces[k].shape, IDENTITY)
+            else:
+                d, p1, p2, n = signed_distance_value(shape, Tc, self.pieces[k].shape, IDENTITY), None, None, None
             if d < best[0]:
                 best = (d, p1, p2, n, int(k))
         return best

@@ -24,7 +24,7 @@ import functools
 import mujoco
 import numpy as np
 
-from optigrasp.collision import IDENTITY, coal_transform, signed_distance
+from optigrasp.collision import IDENTITY, coal_transform, signed_distance, signed_distance_value
 from optigrasp.rotations import matrix_to_quat, quat_to_matrix, rotvec_to_matrix
 from optigrasp.solvers.squeeze import tangents
 
@@ -174,9 +174,9 @@ class Linearizer:
             out.append(rows)
         return out
 
-    def _self_distances(self, poses, cutoff):
+    def _self_distances(self, poses, cutoff, witness: bool = True):
         """Pairs of ``self.pairs`` closer than ``cutoff``: sorted (d, geom a, geom b, witness on a,
-        witness on b, normal a→b)."""
+        witness on b, normal a→b); ``witness=False``: the distances only (the rest None)."""
         rows = []
         if not len(self.pairs):
             return rows
@@ -190,7 +190,10 @@ class Linearizer:
                 if g not in coal_poses:
                     coal_poses[g] = coal_transform(poses[g])
             Ta, Tb = coal_poses[a], coal_poses[b]
-            d, p1, p2, n = signed_distance(self.hand.geoms[a].shape, Ta, self.hand.geoms[b].shape, Tb)
+            if witness:
+                d, p1, p2, n = signed_distance(self.hand.geoms[a].shape, Ta, self.hand.geoms[b].shape, Tb)
+            else:
+                d, p1, p2, n = signed_distance_value(self.hand.geoms[a].shape, Ta, self.hand.geoms[b].shape, Tb), None, None, None
             if d < cutoff:
                 rows.append((d, a, b, p1, p2, n))
         rows.sort(key=lambda r: r[0])
@@ -306,7 +309,7 @@ class Linearizer:
         return self._self_penetration(self._at(wrist_pos, wrist_quat, joints, query=False)[1])
 
     def _self_penetration(self, poses) -> float:
-        rows = self._self_distances(poses, cutoff=0.0)  # sorted: the first is the deepest
+        rows = self._self_distances(poses, cutoff=0.0, witness=False)  # sorted: the first is the deepest
         return max(0.0, -rows[0][0]) if rows else 0.0
 
     def min_distance(self, wrist_pos, wrist_quat, joints, cutoff: float = 0.05) -> float:
@@ -319,7 +322,7 @@ class Linearizer:
         best = np.inf
         for gi in np.argsort(box.min(axis=1) - self.reach):  # nearest geoms first
             # pieces that cannot beat the best distance so far are skipped (nearest boxes first)
-            d = self.obj.shape_distance(self.hand.geoms[gi].shape, poses[gi], self.reach[gi], min(cutoff, best), box[gi])[0]
+            d = self.obj.shape_distance(self.hand.geoms[gi].shape, poses[gi], self.reach[gi], min(cutoff, best), box[gi], witness=False)[0]
             best = min(best, d)
         return best
 

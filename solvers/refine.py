@@ -280,7 +280,7 @@ class Refiner:
                 trial[idx] += a * closing[idx]
             poses = hand.geom_poses(t, q, hand.clip_joints(trial))
             box = self.obj.piece_box_distances(poses[:, :3, 3])
-            return [min((self.obj.shape_distance(hand.geoms[g].shape, poses[g], lin.reach[g], cutoff, box[g])[0] for g in fingers[k][0].geoms),
+            return [min((self.obj.shape_distance(hand.geoms[g].shape, poses[g], lin.reach[g], cutoff, box[g], witness=False)[0] for g in fingers[k][0].geoms),
                         default=np.inf) if k in which else np.inf for k in range(len(fingers))]
 
         everyone = set(range(len(fingers)))

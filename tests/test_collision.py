@@ -85,3 +85,18 @@ def test_signed_distance_closed_form():
         Ts[1, 3] = x
         d, *_ = signed_distance(coal.Sphere(0.01), T, sphere, Ts)
         assert abs(d - (x - 0.02)) < 1e-9
+
+
+def test_the_value_alone_is_the_signed_distance(rng):
+    """signed_distance_value reuses one result object: each answer is still its own query's,
+    not the smallest seen so far (coal keeps a result's minimum until it is cleared)."""
+    from optigrasp.collision import signed_distance_value
+    from optigrasp.rotations import rotvec_to_matrix
+
+    shapes = (coal.Box(0.04, 0.02, 0.03), coal.Capsule(0.01, 0.04), coal.Sphere(0.015))
+    for k in range(60):  # far and overlapping pairs, in an order that would expose a kept minimum
+        a, b = shapes[k % 3], shapes[(k + 1) % 3]
+        T = np.eye(4)
+        T[:3, :3] = rotvec_to_matrix(rng.normal(size=3))
+        T[:3, 3] = rng.normal(scale=0.03 if k % 2 else 0.005, size=3)
+        assert signed_distance_value(a, np.eye(4), b, T) == signed_distance(a, np.eye(4), b, T)[0]
