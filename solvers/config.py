@@ -41,7 +41,9 @@ class RefineConfig:
     while the exact check still finds the hand in the object or in itself; trust region
     ``trust_translation_m``, ``trust_rotation_rad``, ``trust_joint_rad`` per iteration; stop
     when the step is below ``step_tolerance`` (max-norm, m and rad). IPOPT: ``ipopt_tol``,
-    ``ipopt_constr_viol_tol``, ``ipopt_max_iter``, ``ipopt_mu_init``, ``ipopt_mu_strategy``;
+    ``ipopt_constr_viol_tol``, ``ipopt_max_iter``, ``ipopt_mu_init`` (used by the ``"monotone"``
+    strategy only: under the default ``"adaptive"`` one the benchmark's iteration counts are
+    the same for 1e-3, 1e-2 and 1e-1), ``ipopt_mu_strategy``;
     ``ipopt_warm_start``: start each
     solve after the first from the previous linearization's multipliers (IPOPT's
     ``warm_start_init_point``; off, IPOPT computes its own: 18 % fewer iterations and 10 % less
