@@ -137,10 +137,11 @@ class RefineConfig:
     repair_max_outer_recovery: int = 12
     pregrasp_tries: tuple[tuple[float, float], ...] = ((0.05, 0.0), (0.05, 0.005), (0.1, 0.01), (0.2, 0.02), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
     pregrasp_path_checks: int = 3
-    # 3 cm / 0.3 rad: the same judged success on the Allegro seeds with 8 % fewer IPOPT
-    # iterations, but on LEAP no fewer and one more grasp left penetrating (of 60)
-    trust_translation_m: float = 0.02
-    trust_rotation_rad: float = 0.2
+    # 3 cm / 0.3 rad rather than 2 cm / 0.2 rad: judged success 64.0 % against 61.6 % on the
+    # Allegro benchmark (528 seeds, 60.5 against 61.5 IPOPT iterations) and 48.3 % against
+    # 41.7 % on LEAP (120 seeds; one of them left penetrating, against none)
+    trust_translation_m: float = 0.03
+    trust_rotation_rad: float = 0.3
     trust_joint_rad: float = 0.3
     step_tolerance: float = 1.0e-3
     ipopt_tol: float = 1.0e-3
