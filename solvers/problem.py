@@ -305,7 +305,7 @@ class RefineProblem:
         # two solvers of the same NLP: a solve given multipliers starts from them (IPOPT's
         # warm_start_init_point, with RefineConfig.ipopt_warm_start); one without them, e.g. the
         # first of a grasp, from IPOPT's own initial point (bound push, least-squares
-        # multipliers), which takes 15.6 instead of 18.8 iterations on average
+        # multipliers), which takes 14.6 instead of 18.8 iterations on average (60 seeds)
         cold = {**opts, "ipopt.warm_start_init_point": "no"}
         warm = {**opts, "ipopt.warm_start_init_point": "yes" if cfg.ipopt_warm_start else "no"}
         nlp = {"x": xs, "p": p, "f": f_s, "g": g_s}
