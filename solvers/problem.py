@@ -307,7 +307,7 @@ class RefineProblem:
         # first of a grasp, from IPOPT's own initial point (bound push, least-squares
         # multipliers), which takes 14.6 instead of 18.8 iterations on average (60 seeds)
         cold = {**opts, "ipopt.warm_start_init_point": "no"}
-        warm = {**opts, "ipopt.warm_start_init_point": "yes" if cfg.ipopt_warm_start else "no"}
+        warm = {**opts, "ipopt.warm_start_init_point": "yes"}
         nlp = {"x": xs, "p": p, "f": f_s, "g": g_s}
         self.cold_solver = ca.nlpsol("refine", "ipopt", nlp, cold)
         library = None
@@ -321,9 +321,8 @@ class RefineProblem:
         self.compiled = library is not None  # whether the functions run as machine code
         if library is not None:
             self.cold_solver = ca.nlpsol("refine", "ipopt", library, cold)
-            self.solver = ca.nlpsol("refine", "ipopt", library, warm)
-        else:
-            self.solver = ca.nlpsol("refine", "ipopt", nlp, warm)
+        # with ipopt_warm_start off no multipliers are handed on: one solver serves every solve
+        self.solver = ca.nlpsol("refine", "ipopt", library if library is not None else nlp, warm) if cfg.ipopt_warm_start else self.cold_solver
 
     # ------------------------------------------------------------------ helpers
 
