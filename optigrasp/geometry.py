@@ -37,7 +37,7 @@ from scipy.cluster.vq import kmeans2
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from optigrasp.cloud import PointCloud
-from optigrasp.collision import coal_convex
+from optigrasp.collision import IDENTITY, coal_convex, coal_transform, signed_distance, signed_distance_value
 from optigrasp.contacts import farthest_point_sampling
 from optigrasp.convex import CoacdConfig, decompose
 from optigrasp.errors import InvalidConfig, InvalidMesh
@@ -375,8 +375,6 @@ class ObjectGeometry:
         shape origin's :meth:`piece_box_distances`, when already computed. ``witness=False``:
         the distance and piece only (points and normal None), the same distance in less time.
         """
-        from optigrasp.collision import IDENTITY, coal_transform, signed_distance, signed_distance_value
-
         box = self.piece_box_distances(T[:3, 3]) if box_distances is None else box_distances
         bound = box - reach  # lower bounds of the distances
         best = (np.inf, None, None, None, -1)

@@ -215,19 +215,28 @@ class Linearizer:
         # key points (box corners, capsule ends), which guard against rotations; ranked by value
         value, body, point, normal, offset = [], [], [], [], []
         for gi, pairs in enumerate(self._geom_piece_distances(poses, cfg.activation_m)):
+            if not pairs:
+                continue
             geom = hand.geoms[gi]
             Tb = body_T[geom.body]
             keys = pr.key_points[gi]
             keys_world = keys @ Tb[:3, :3].T + Tb[:3, 3]
-            for d, p1, p2, n in pairs:
+            # per pair one block of rows: its witness point, then the geom's key points
+            v, pt = np.empty((len(pairs), len(keys) + 1)), np.empty((len(pairs), len(keys) + 1, 3))
+            nm, of = np.empty((len(pairs), len(keys) + 1, 3)), np.empty((len(pairs), len(keys) + 1))
+            for j, (d, p1, p2, n) in enumerate(pairs):
                 nrm = -n  # from the piece to the geom
                 base = float(nrm @ p2)
                 off = base + float(pr.key_radius[gi])
-                value += [[d], keys_world @ nrm - off]
-                point += [(Tb[:3, :3].T @ (p1 - Tb[:3, 3]))[None], keys]
-                normal.append(np.broadcast_to(nrm, (len(keys) + 1, 3)))
-                offset += [[base], np.full(len(keys), off)]
-                body.append(np.full(len(keys) + 1, geom.body))
+                v[j, 0], v[j, 1:] = d, keys_world @ nrm - off
+                pt[j, 0], pt[j, 1:] = Tb[:3, :3].T @ (p1 - Tb[:3, 3]), keys
+                nm[j] = nrm
+                of[j, 0], of[j, 1:] = base, off
+            value.append(v.ravel())
+            point.append(pt.reshape(-1, 3))
+            normal.append(nm.reshape(-1, 3))
+            offset.append(of.ravel())
+            body.append(np.full(v.size, geom.body))
         pen_point = np.zeros((C, 3))
         pen_normal, pen_offset = np.zeros((C, 3)), np.full(C, -1.0)  # an unused slot: 0 ≥ −1 always holds
         if value:
@@ -319,8 +328,11 @@ class Linearizer:
 
     def _min_distance(self, poses, cutoff: float) -> float:
         box = self.obj.piece_box_distances(poses[:, :3, 3])
+        bound = box.min(axis=1) - self.reach  # lower bounds of the geoms' distances
         best = np.inf
-        for gi in np.argsort(box.min(axis=1) - self.reach):  # nearest geoms first
+        for gi in np.argsort(bound):  # nearest geoms first
+            if bound[gi] > min(cutoff, best):  # neither this geom nor any after it can count
+                break
             # pieces that cannot beat the best distance so far are skipped (nearest boxes first)
             d = self.obj.shape_distance(self.hand.geoms[gi].shape, poses[gi], self.reach[gi], min(cutoff, best), box[gi], witness=False)[0]
             best = min(best, d)

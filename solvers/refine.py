@@ -271,6 +271,7 @@ class Refiner:
         closing = hand.closing
         fingers = [(f, [j for j in f.joints if closing[j] != 0]) for f in hand.fingers]
         fingers = [(f, idx) for f, idx in fingers if idx]
+        finger_geoms = [np.array(f.geoms, dtype=int) for f, _ in fingers]
         touch = cfg.squeeze_touch_m
         cutoff = touch + 1e-4  # pieces farther than the touch distance cannot decide the answer
 
@@ -279,9 +280,17 @@ class Refiner:
             for (_, idx), a in zip(fingers, angles):
                 trial[idx] += a * closing[idx]
             poses = hand.geom_poses(t, q, hand.clip_joints(trial))
-            box = self.obj.piece_box_distances(poses[:, :3, 3])
-            return [min((self.obj.shape_distance(hand.geoms[g].shape, poses[g], lin.reach[g], cutoff, box[g], witness=False)[0] for g in fingers[k][0].geoms),
-                        default=np.inf) if k in which else np.inf for k in range(len(fingers))]
+            out = [np.inf] * len(fingers)
+            for k in which:
+                geoms = finger_geoms[k]
+                if not len(geoms):
+                    continue
+                box = self.obj.piece_box_distances(poses[geoms, :3, 3])
+                # a geom whose nearest piece box lies beyond the cutoff reads inf (skipped here)
+                near = box.min(axis=1) - lin.reach[geoms] <= cutoff
+                out[k] = min((self.obj.shape_distance(hand.geoms[g].shape, poses[g], lin.reach[g], cutoff, box[i], witness=False)[0]
+                              for i, g in enumerate(geoms) if near[i]), default=np.inf)
+            return out
 
         everyone = set(range(len(fingers)))
         at_zero = gaps([0.0] * len(fingers), everyone)
