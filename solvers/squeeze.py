@@ -11,7 +11,7 @@ fingers had closed, before any external force). The balanced squeeze chooses the
 2. forces: each contact's force in its friction cone (μ ``squeeze_friction``,
    ``squeeze_cone_edges`` edges), every finger pushing with at least ``squeeze_force_n`` along
    its normals, the palm (and any body without joints) pushing only as much as balance needs;
-   chosen by bounded least squares (``scipy.optimize.lsq_linear``) to make the net wrench on the
+   chosen by non-negative least squares (``scipy.optimize.nnls``) to make the net wrench on the
    object as small as possible, torques taken about the centre of mass and divided by the mean
    contact radius, with the added forces penalized (``squeeze_regularization``): a grip balanced
    only by tens of newtons of internal force makes the fingers slam into a free object, and
@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from scipy.optimize import lsq_linear
+from scipy.optimize import nnls
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,7 +128,9 @@ def balance_forces(points, normals, finger, center, finger_force_n: float, mu: f
     b = -wrench(base)
     A_reg = np.vstack([A, regularization * np.eye(m * n_edges)])
     b_reg = np.concatenate([b, np.zeros(m * n_edges)])
-    w = lsq_linear(A_reg, b_reg, bounds=(0.0, np.inf), method="bvls").x
+    # non-negative least squares (the regularization makes the minimizer unique): scipy's
+    # Lawson–Hanson NNLS, a quarter of the time of lsq_linear's BVLS for the same solution
+    w = nnls(A_reg, b_reg, maxiter=50 * A_reg.shape[1])[0]
     forces = base + np.einsum("mk,mkj->mj", w.reshape(m, n_edges), edges)
     return forces, wrench(forces)
 
