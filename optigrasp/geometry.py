@@ -364,7 +364,16 @@ class ObjectGeometry:
         gap = np.maximum(0.0, np.maximum(self._piece_lo - c, c - self._piece_hi))
         return np.sqrt(np.einsum("...i,...i->...", gap, gap))
 
-    def shape_distance(self, shape, T: np.ndarray, reach: float, cutoff: float = np.inf, box_distances=None, witness: bool = True):
+    def box_box_distances(self, lo, hi) -> np.ndarray:
+        """(G, P) Euclidean distance of each axis-aligned box [lo, hi] ((G, 3) each) to each
+        convex piece's bounding box (0 where they overlap): a lower bound of the distance of
+        anything inside the box to the piece."""
+        lo, hi = np.asarray(lo, dtype=float)[:, None], np.asarray(hi, dtype=float)[:, None]
+        gap = np.maximum(0.0, np.maximum(self._piece_lo - hi, lo - self._piece_hi))
+        return np.sqrt(np.einsum("gpi,gpi->gp", gap, gap))
+
+    def shape_distance(self, shape, T: np.ndarray, reach: float, cutoff: float = np.inf, box_distances=None, witness: bool = True,
+                       bounds=None):
         """Smallest signed distance of a coal ``shape`` at pose ``T`` to the convex pieces.
 
         Pieces whose bounding box is farther than ``reach`` (the shape's bounding radius about its
@@ -374,9 +383,14 @@ class ObjectGeometry:
         (inf, None, None, None, -1) when every piece was skipped. ``box_distances``: the
         shape origin's :meth:`piece_box_distances`, when already computed. ``witness=False``:
         the distance and piece only (points and normal None), the same distance in less time.
+        ``bounds``: (P,) lower bounds of the distances to the pieces, in place of the box
+        distances less ``reach`` (any valid bounds give the same distance; tighter ones skip more).
         """
-        box = self.piece_box_distances(T[:3, 3]) if box_distances is None else box_distances
-        bound = box - reach  # lower bounds of the distances
+        if bounds is None:
+            box = self.piece_box_distances(T[:3, 3]) if box_distances is None else box_distances
+            bound = box - reach  # lower bounds of the distances
+        else:
+            bound = bounds
         best = (np.inf, None, None, None, -1)
         if not bound.min(initial=np.inf) <= cutoff:  # every piece is beyond the cutoff
             return best

@@ -125,6 +125,11 @@ class Linearizer:
         # per finger with contact candidates: the indices of those that may be its touch point
         self.pad_points = [idx for idx in problem.finger_points if len(idx)]
         self.center = obj.mass_properties().center_of_mass if obj.mesh is not None else obj.surface_points.mean(0)
+        # every geom's bounding box in its own frame (key points grown by the radius: the
+        # shape lies within), as centre and half extents
+        lo = np.array([g.key_points.min(axis=0) - g.radius for g in hand.geoms]).reshape(-1, 3)
+        hi = np.array([g.key_points.max(axis=0) + g.radius for g in hand.geoms]).reshape(-1, 3)
+        self._box_centre, self._box_half = 0.5 * (lo + hi), 0.5 * (hi - lo)
         self._memo: dict = {}  # the last grasps' kinematics and surface query (see _at)
         self._slots: dict = {}  # body -> its penetration slot indices
         for c, b in enumerate(problem.pen_slot_body):
@@ -158,12 +163,34 @@ class Linearizer:
             hit[3] = self.obj.query(hit[2])
         return tuple(hit)
 
+    def geom_boxes(self, poses, geoms=None) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi), (G, 3) each: axis-aligned boxes that contain the geoms at ``poses`` (grown
+        by 1 nm against rounding); ``geoms``: the indices of the geoms ``poses`` are of (all)."""
+        c, h = (self._box_centre, self._box_half) if geoms is None else (self._box_centre[geoms], self._box_half[geoms])
+        R = poses[:, :3, :3]
+        centre = np.einsum("gij,gj->gi", R, c) + poses[:, :3, 3]
+        half = np.einsum("gij,gj->gi", np.abs(R), h) + 1e-9
+        return centre - half, centre + half
+
+    def piece_bounds(self, poses, geoms=None) -> np.ndarray:
+        """(G, P) lower bounds of the signed distance of each geom at ``poses`` to each object
+        piece: the bounding sphere's, or, where the geom's bounding box is apart from the piece's
+        (the distance is positive), the larger of it and the boxes' distance (overlapping boxes
+        bound no penetration depth)."""
+        reach = self.reach if geoms is None else self.reach[geoms]
+        bound = self.obj.piece_box_distances(poses[:, :3, 3]) - reach[:, None]
+        apart = self.obj.box_box_distances(*self.geom_boxes(poses, geoms))
+        return np.where(apart > 0, np.maximum(bound, apart), bound)
+
     def _geom_piece_distances(self, poses, cutoff):
         """For every geom: sorted list of (d, witness on geom, witness on piece, normal geom→piece)."""
         out = []
         box = self.obj.piece_box_distances(poses[:, :3, 3])  # (G, P)
+        # two lower bounds of each (geom, piece) distance: the bounding sphere's and the geom's
+        # bounding box's to the piece's box
+        within = (box <= self.reach[:, None] + cutoff) & (self.obj.box_box_distances(*self.geom_boxes(poses)) <= cutoff)
         for gi, (geom, T) in enumerate(zip(self.hand.geoms, poses)):
-            near = np.flatnonzero(box[gi] <= self.reach[gi] + cutoff)
+            near = np.flatnonzero(within[gi])
             rows = []
             Tc = coal_transform(T) if len(near) else None
             for k in near:
@@ -174,29 +201,33 @@ class Linearizer:
             out.append(rows)
         return out
 
-    def _self_distances(self, poses, cutoff, witness: bool = True):
+    def _self_distances(self, poses, cutoff, witness: bool = True, keep: int | None = None):
         """Pairs of ``self.pairs`` closer than ``cutoff``: sorted (d, geom a, geom b, witness on a,
-        witness on b, normal a→b); ``witness=False``: the distances only (the rest None)."""
+        witness on b, normal a→b); ``witness=False``: the distances only (the rest None);
+        ``keep``: the closest ``keep`` pairs only (their witnesses computed for them alone)."""
         rows = []
         if not len(self.pairs):
             return rows
         a_idx, b_idx = self._pair_index
         gap = np.linalg.norm(poses[a_idx, :3, 3] - poses[b_idx, :3, 3], axis=1) - self.reach[a_idx] - self.reach[b_idx]
-        near = np.flatnonzero(gap <= cutoff)
+        lo, hi = self.geom_boxes(poses)  # and the distance of their bounding boxes, a lower bound too
+        box_gap = np.maximum(0.0, np.maximum(lo[b_idx] - hi[a_idx], lo[a_idx] - hi[b_idx]))
+        near = np.flatnonzero((gap <= cutoff) & (np.sqrt(np.einsum("ki,ki->k", box_gap, box_gap)) <= cutoff))
         coal_poses = {}
+        geoms = self.hand.geoms
         for k in near:
             a, b = int(a_idx[k]), int(b_idx[k])
             for g in (a, b):
                 if g not in coal_poses:
                     coal_poses[g] = coal_transform(poses[g])
-            Ta, Tb = coal_poses[a], coal_poses[b]
-            if witness:
-                d, p1, p2, n = signed_distance(self.hand.geoms[a].shape, Ta, self.hand.geoms[b].shape, Tb)
-            else:
-                d, p1, p2, n = signed_distance_value(self.hand.geoms[a].shape, Ta, self.hand.geoms[b].shape, Tb), None, None, None
+            d = signed_distance_value(geoms[a].shape, coal_poses[a], geoms[b].shape, coal_poses[b])
             if d < cutoff:
-                rows.append((d, a, b, p1, p2, n))
+                rows.append((d, a, b, None, None, None))
         rows.sort(key=lambda r: r[0])
+        if keep is not None:
+            rows = rows[:keep]
+        if witness:  # the same distance with its witness points (signed_distance_value's contract)
+            rows = [(d, a, b, *signed_distance(geoms[a].shape, coal_poses[a], geoms[b].shape, coal_poses[b])[1:]) for d, a, b, *_ in rows]
         return rows
 
     def parameters(self, state: GraspState, prior: GraspState) -> np.ndarray:
@@ -286,7 +317,7 @@ class Linearizer:
             "self_normal": np.zeros((S, 3)), "self_active": np.zeros(S),
         }
         if S:
-            for j, (d, a, b, p1, p2, n) in enumerate(self._self_distances(poses, cfg.activation_m)[:S]):
+            for j, (d, a, b, p1, p2, n) in enumerate(self._self_distances(poses, cfg.activation_m, keep=S)):
                 ba, bb = hand.geoms[a].body, hand.geoms[b].body
                 values["self_body_a"][j, ba] = 1.0
                 values["self_body_b"][j, bb] = 1.0
@@ -327,14 +358,15 @@ class Linearizer:
         return self._min_distance(self._at(wrist_pos, wrist_quat, joints, query=False)[1], cutoff)
 
     def _min_distance(self, poses, cutoff: float) -> float:
-        box = self.obj.piece_box_distances(poses[:, :3, 3])
-        bound = box.min(axis=1) - self.reach  # lower bounds of the geoms' distances
+        piece_bound = self.piece_bounds(poses)
+        bound = piece_bound.min(axis=1)  # lower bounds of the geoms' distances
         best = np.inf
         for gi in np.argsort(bound):  # nearest geoms first
             if bound[gi] > min(cutoff, best):  # neither this geom nor any after it can count
                 break
-            # pieces that cannot beat the best distance so far are skipped (nearest boxes first)
-            d = self.obj.shape_distance(self.hand.geoms[gi].shape, poses[gi], self.reach[gi], min(cutoff, best), box[gi], witness=False)[0]
+            # pieces that cannot beat the best distance so far are skipped (nearest first)
+            d = self.obj.shape_distance(self.hand.geoms[gi].shape, poses[gi], self.reach[gi], min(cutoff, best), witness=False,
+                                        bounds=piece_bound[gi])[0]
             best = min(best, d)
         return best
 

@@ -273,38 +273,43 @@ class Refiner:
         fingers = [(f, idx) for f, idx in fingers if idx]
         finger_geoms = [np.array(f.geoms, dtype=int) for f, _ in fingers]
         touch = cfg.squeeze_touch_m
-        cutoff = touch + 1e-4  # pieces farther than the touch distance cannot decide the answer
 
-        def gaps(angles, which):
+        def touching(angles, which):
+            # per finger: whether one of its geoms comes within the touch distance of the object
+            # (nearest first; the first that does settles it)
             trial = np.array(th, dtype=float)
             for (_, idx), a in zip(fingers, angles):
                 trial[idx] += a * closing[idx]
             poses = hand.geom_poses(t, q, hand.clip_joints(trial))
-            out = [np.inf] * len(fingers)
+            out = [False] * len(fingers)
             for k in which:
                 geoms = finger_geoms[k]
                 if not len(geoms):
                     continue
-                box = self.obj.piece_box_distances(poses[geoms, :3, 3])
-                # a geom whose nearest piece box lies beyond the cutoff reads inf (skipped here)
-                near = box.min(axis=1) - lin.reach[geoms] <= cutoff
-                out[k] = min((self.obj.shape_distance(hand.geoms[g].shape, poses[g], lin.reach[g], cutoff, box[i], witness=False)[0]
-                              for i, g in enumerate(geoms) if near[i]), default=np.inf)
+                piece_bound = lin.piece_bounds(poses[geoms], geoms)
+                bound = piece_bound.min(axis=1)  # lower bounds of the geoms' distances
+                for i in np.argsort(bound):
+                    if bound[i] > touch:  # neither this geom nor any after it can touch
+                        break
+                    g = int(geoms[i])
+                    if self.obj.shape_distance(hand.geoms[g].shape, poses[g], lin.reach[g], touch, witness=False, bounds=piece_bound[i])[0] <= touch:
+                        out[k] = True
+                        break
             return out
 
         everyone = set(range(len(fingers)))
-        at_zero = gaps([0.0] * len(fingers), everyone)
-        at_end = gaps([cfg.squeeze_search_rad] * len(fingers), everyone)
+        at_zero = touching([0.0] * len(fingers), everyone)
+        at_end = touching([cfg.squeeze_search_rad] * len(fingers), everyone)
         lo, hi = np.zeros(len(fingers)), np.full(len(fingers), cfg.squeeze_search_rad)
-        searching = {k for k in everyone if at_zero[k] > touch and at_end[k] <= touch}
+        searching = {k for k in everyone if not at_zero[k] and at_end[k]}
         for _ in range(cfg.squeeze_search_steps if searching else 0):  # 10 steps: 0.5 rad / 1024, 0.05 mm at a fingertip
             mid = 0.5 * (lo + hi)
-            g = gaps(np.where([k in searching for k in range(len(fingers))], mid, 0.0), searching)
+            hit = touching(np.where([k in searching for k in range(len(fingers))], mid, 0.0), searching)
             for k in searching:
-                lo[k], hi[k] = (mid[k], hi[k]) if g[k] > touch else (lo[k], mid[k])
+                lo[k], hi[k] = (lo[k], mid[k]) if hit[k] else (mid[k], hi[k])
         out = []
         for k, (_, idx) in enumerate(fingers):
-            if at_zero[k] <= touch:
+            if at_zero[k]:
                 out.append((idx, 0.0, True))
             elif k in searching:
                 out.append((idx, float(hi[k]), True))
@@ -334,11 +339,12 @@ class Refiner:
         for opening, backoff in cfg.pregrasp_tries:
             step = np.clip(hand.open_posture - th, -opening, opening)
             cand = (t - backoff * n, q.copy(), hand.clip_joints(th + np.where(hand.closing != 0, step, 0.0)))
-            pen = max(0.0, -lin.min_distance(*cand))
+            # penetration depths only: distances beyond 0 need not be searched (cutoff 0)
+            pen = max(0.0, -lin.min_distance(*cand, cutoff=0.0))
             way = np.inf if pen > 0 else 0.0  # the way's penetration, once the candidate is free
             if pen == 0:
                 for a in alphas:
-                    way = max(way, -lin.min_distance((1 - a) * cand[0] + a * t, slerp(cand[1], q, a), (1 - a) * cand[2] + a * th))
+                    way = max(way, -lin.min_distance((1 - a) * cand[0] + a * t, slerp(cand[1], q, a), (1 - a) * cand[2] + a * th, cutoff=0.0))
             key = (pen, way, max(0.0, lin.self_penetration(*cand) - allowed))
             if best_key is None or key < best_key:
                 best, best_key = (cand, pen), key

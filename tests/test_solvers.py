@@ -370,6 +370,35 @@ def test_min_distance_and_exact_penetration_are_the_brute_force_minimum(allegro_
             assert ref.linearizer.exact_check(t, q, th).penetration == pytest.approx(max(0.0, -brute), abs=1e-9)
 
 
+def test_distance_bounds_never_exceed_the_exact_signed_distance(allegro_problem):
+    """The bounds that let searches skip coal queries are lower bounds of the signed distances,
+    penetrating pairs included; the self-collision rows they prune are those of every pair."""
+    from optigrasp.collision import IDENTITY, signed_distance
+
+    from optigrasp.objects import load_object
+
+    hand = allegro_problem.hand
+    mug = load_object("mug_v00")  # many convex pieces
+    ref = Refiner(hand, mug, problem=allegro_problem)
+    lin = ref.linearizer
+    rng = np.random.default_rng(3)
+    c = mug.surface_points.mean(axis=0)
+    deepest = 0.0
+    for _ in range(12):
+        t, q, th = palm_facing(hand, 0.0, rng.uniform(-0.03, 0.01), hand.clip_joints(hand.open_posture + rng.uniform(0, 1.2) * hand.closing))
+        t = t + c + rng.normal(scale=0.01, size=3)
+        poses = hand.geom_poses(t, q, th)
+        bounds = lin.piece_bounds(poses)
+        exact = np.array([[signed_distance(g.shape, poses[i], p.shape, IDENTITY)[0] for p in mug.pieces] for i, g in enumerate(hand.geoms)])
+        assert np.all(bounds <= exact + 1e-9)
+        deepest = min(deepest, exact.min())
+        for cutoff in (0.0, 0.02):
+            rows = lin._self_distances(poses, cutoff, witness=False)
+            brute = sorted(d for a, b in lin.pairs if (d := signed_distance(hand.geoms[a].shape, poses[a], hand.geoms[b].shape, poses[b])[0]) < cutoff)
+            np.testing.assert_allclose([r[0] for r in rows], brute, atol=1e-12)
+    assert deepest < -0.005  # penetrating configurations were among them
+
+
 def test_pregrasp_way_to_the_grasp_is_checked(allegro_problem, box):
     """A pregrasp candidate that is free itself but whose way to the grasp meets the object is
     passed over for the next one; without path checks the first free candidate is taken; when
@@ -381,7 +410,7 @@ def test_pregrasp_way_to_the_grasp_is_checked(allegro_problem, box):
     n = hand.palm_normal_world(t, q, th)
     calls = []
 
-    def fake_min_distance(wrist_pos, wrist_quat, joints):  # blocked a quarter of the way from the first candidate
+    def fake_min_distance(wrist_pos, wrist_quat, joints, cutoff=0.05):  # blocked a quarter of the way from the first candidate
         calls.append((np.array(wrist_pos), np.array(joints)))
         return -0.002 if len(calls) == 2 else 0.01
 
@@ -401,7 +430,7 @@ def test_pregrasp_way_to_the_grasp_is_checked(allegro_problem, box):
     ref.config = dataclasses.replace(ref.config, pregrasp_path_checks=3)
     calls.clear()
 
-    def blocked(wrist_pos, wrist_quat, joints):
+    def blocked(wrist_pos, wrist_quat, joints, cutoff=0.05):
         calls.append(1)
         k = len(calls)
         if k == 1:
