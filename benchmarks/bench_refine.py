@@ -18,7 +18,8 @@ median and 90th-percentile seconds per refined grasp on one core, outer and IPOP
 penetration before/after (exact, coal) and at the pregrasp, share of grasps with judged
 penetration ≤ 1 mm at grasp and pregrasp, and judged success (PROTOCOL.md §1, fc setting);
 where the time goes (IPOPT's own work per iteration, the NLP function evaluations, the rest);
-for rows with the balanced squeeze, judged success of the grasps whose grip balances and of the others;
+the median in units of the run's IPOPT iteration (comparable between runs on a machine whose
+speed changes); for rows with the balanced squeeze, judged success of the grasps whose grip balances and of the others;
 the judge's failure modes per row.
 """
 
@@ -184,6 +185,10 @@ def main() -> int:
                     seconds_mean=float(np.mean(s_)), solver_seconds_mean=float(np.mean(row["solver_seconds"])),
                     function_seconds_mean=float(np.mean(row["function_seconds"])),
                     ms_per_ipopt_iteration=1e3 * float(np.sum(row["solver_seconds"]) - np.sum(row["function_seconds"])) / max(1, int(np.sum(row["inner"]))),
+                    # the median in units of this run's IPOPT iteration: times of runs on a machine
+                    # whose speed changes compare through it
+                    median_in_ipopt_iterations=float(np.median(s_)) * max(1, int(np.sum(row["inner"])))
+                    / max(1e-12, float(np.sum(row["solver_seconds"]) - np.sum(row["function_seconds"]))),
                     outer_mean=float(np.mean(row["outer"])), inner_mean=float(np.mean(row["inner"])),
                     penetration_before_mm_max=1e3 * float(np.max(row["pen_before"])), penetration_after_mm_max=1e3 * float(np.max(row["pen_after"])),
                     pregrasp_penetration_mm_max=1e3 * float(np.max(row["pen_pregrasp"])),
@@ -222,7 +227,8 @@ def main() -> int:
                 rest = o["seconds_mean"] - o["solver_seconds_mean"]
                 print(f"  {name} ({'compiled' if compiled.get(name) else 'interpreted'} functions): mean {1e3 * o['seconds_mean']:.0f} ms per grasp = IPOPT {1e3 * (o['solver_seconds_mean'] - o['function_seconds_mean']):.0f} ms "
                       f"({o['ms_per_ipopt_iteration']:.2f} ms per iteration) + NLP functions {1e3 * o['function_seconds_mean']:.0f} ms "
-                      f"+ linearization, checks, squeeze, pregrasp {1e3 * rest:.0f} ms")
+                      f"+ linearization, checks, squeeze, pregrasp {1e3 * rest:.0f} ms; "
+                      f"the median is worth {o['median_in_ipopt_iterations']:.0f} IPOPT iterations of this run")
         for name, o in out_set["rows"].items():
             if "balanced_share" in o:
                 fmt = lambda v: "—" if v is None else f"{100 * v:.1f} %"  # noqa: E731
