@@ -185,10 +185,7 @@ class Linearizer:
     def _geom_piece_distances(self, poses, cutoff):
         """For every geom: sorted list of (d, witness on geom, witness on piece, normal geom→piece)."""
         out = []
-        box = self.obj.piece_box_distances(poses[:, :3, 3])  # (G, P)
-        # two lower bounds of each (geom, piece) distance: the bounding sphere's and the geom's
-        # bounding box's to the piece's box
-        within = (box <= self.reach[:, None] + cutoff) & (self.obj.box_box_distances(*self.geom_boxes(poses)) <= cutoff)
+        within = self.piece_bounds(poses) <= cutoff  # (G, P): the pairs that may be closer than the cutoff
         for gi, (geom, T) in enumerate(zip(self.hand.geoms, poses)):
             near = np.flatnonzero(within[gi])
             rows = []
