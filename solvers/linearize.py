@@ -354,16 +354,20 @@ class Linearizer:
         or inf when every geom is farther than ``cutoff``."""
         return self._min_distance(self._at(wrist_pos, wrist_quat, joints, query=False)[1], cutoff)
 
-    def _min_distance(self, poses, cutoff: float) -> float:
-        piece_bound = self.piece_bounds(poses)
-        bound = piece_bound.min(axis=1)  # lower bounds of the geoms' distances
+    def _min_distance(self, poses, cutoff: float, geoms=None) -> float:
+        """:meth:`min_distance` of the geoms at ``poses`` (all of them), or of the geoms indexed
+        by ``geoms`` only (``poses`` still of every geom)."""
+        idx = np.arange(len(poses)) if geoms is None else np.asarray(geoms, dtype=int)
+        piece_bound = self.piece_bounds(poses if geoms is None else poses[idx], geoms)
+        bound = piece_bound.min(axis=1, initial=np.inf)  # lower bounds of the geoms' distances
         best = np.inf
-        for gi in np.argsort(bound):  # nearest geoms first
-            if bound[gi] > min(cutoff, best):  # neither this geom nor any after it can count
+        for i in np.argsort(bound):  # nearest geoms first
+            if bound[i] > min(cutoff, best):  # neither this geom nor any after it can count
                 break
+            g = int(idx[i])
             # pieces that cannot beat the best distance so far are skipped (nearest first)
-            d = self.obj.shape_distance(self.hand.geoms[gi].shape, poses[gi], self.reach[gi], min(cutoff, best), witness=False,
-                                        bounds=piece_bound[gi])[0]
+            d = self.obj.shape_distance(self.hand.geoms[g].shape, poses[g], self.reach[g], min(cutoff, best), witness=False,
+                                        bounds=piece_bound[i])[0]
             best = min(best, d)
         return best
 

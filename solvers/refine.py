@@ -276,25 +276,13 @@ class Refiner:
 
         def touching(angles, which):
             # per finger: whether one of its geoms comes within the touch distance of the object
-            # (nearest first; the first that does settles it)
             trial = np.array(th, dtype=float)
             for (_, idx), a in zip(fingers, angles):
                 trial[idx] += a * closing[idx]
             poses = hand.geom_poses(t, q, hand.clip_joints(trial))
             out = [False] * len(fingers)
             for k in which:
-                geoms = finger_geoms[k]
-                if not len(geoms):
-                    continue
-                piece_bound = lin.piece_bounds(poses[geoms], geoms)
-                bound = piece_bound.min(axis=1)  # lower bounds of the geoms' distances
-                for i in np.argsort(bound):
-                    if bound[i] > touch:  # neither this geom nor any after it can touch
-                        break
-                    g = int(geoms[i])
-                    if self.obj.shape_distance(hand.geoms[g].shape, poses[g], lin.reach[g], touch, witness=False, bounds=piece_bound[i])[0] <= touch:
-                        out[k] = True
-                        break
+                out[k] = lin._min_distance(poses, touch, finger_geoms[k]) <= touch
             return out
 
         everyone = set(range(len(fingers)))
