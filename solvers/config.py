@@ -65,8 +65,9 @@ class RefineConfig:
     targets (k_p = 5) when the squeeze begins and strike the object.
 
     Squeeze (``squeeze``): each finger's closing joints close until the finger touches the
-    object (within ``squeeze_touch_m``; searched up to ``squeeze_search_rad`` by
-    ``squeeze_search_steps`` bisections); then ``"balanced"``: joints offset by
+    object (within ``squeeze_touch_m``; searched up to ``squeeze_search_rad`` by regula falsi
+    on the finger's distance, safeguarded so that the bracket shrinks at least as fast as by
+    ``squeeze_search_steps`` bisections, see ``Refiner.closures_to_contact``); then ``"balanced"``: joints offset by
     τ / ``squeeze_kp`` (the protocol's actuator gain), τ the torques of contact forces that
     balance on the object — each finger pushing ``squeeze_force_n`` along its normals plus
     whatever of its friction cone (μ ``squeeze_friction``, ``squeeze_cone_edges`` edges) balance

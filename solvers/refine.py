@@ -40,6 +40,7 @@ __all__ = ["RefineResult", "Refiner", "refine", "STATUSES", "IPOPT_OK"]
 
 STATUSES = ("ok", "penetration", "solver_failed")
 IPOPT_OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Search_Direction_Becomes_Too_Small")
+_SQUEEZE_ANGLE_TOL = 0.5e-3  # rad: the squeeze search stops on a bracket this narrow
 _EFFORT = ("outer_iterations", "inner_iterations", "solver_seconds", "function_seconds")  # summed over a grasp's solves
 
 
@@ -264,8 +265,18 @@ class Refiner:
         """Per finger with closing joints: (those joints, the closing angle at which the finger
         comes within ``squeeze_touch_m`` of the object, whether it does within the search range).
 
-        Bisection over ``[0, squeeze_search_rad]``, all fingers at once (a finger's geoms move
-        with its own joints only, so one forward kinematics serves every finger's trial).
+        A finger that touches at the grasp gets 0; one that does not touch at
+        ``squeeze_search_rad`` gets that angle and False. Between them the angle is bracketed
+        (the finger farther than ``squeeze_touch_m`` at one end, within it at the other) and
+        found by regula falsi (Illinois) on the finger's signed distance to the object, with a
+        bisection after every step that did not halve the bracket, so that it shrinks at least
+        as fast as by ``squeeze_search_steps`` bisections in twice as many steps. It stops at the
+        first angle where the finger is within ``squeeze_touch_m`` but no closer than half of it,
+        or when the bracket is narrower than 0.5 mrad (0.05 mm at a fingertip); the angle
+        returned always touches. All fingers are searched at once (a finger's geoms move with
+        its own joints only, so one forward kinematics serves every finger's trial). scipy's
+        bracketing root finders solve one scalar function at a time and do not return their
+        bracket, hence this search.
         """
         hand, lin, cfg = self.hand, self.linearizer, self.config
         closing = hand.closing
@@ -273,33 +284,58 @@ class Refiner:
         fingers = [(f, idx) for f, idx in fingers if idx]
         finger_geoms = [np.array(f.geoms, dtype=int) for f, _ in fingers]
         touch = cfg.squeeze_touch_m
+        K = len(fingers)
 
-        def touching(angles, which):
-            # per finger: whether one of its geoms comes within the touch distance of the object
+        def distances(angles, which):
+            # per finger in ``which``: the signed distance of its nearest geom to the object
             trial = np.array(th, dtype=float)
             for (_, idx), a in zip(fingers, angles):
                 trial[idx] += a * closing[idx]
             poses = hand.geom_poses(t, q, hand.clip_joints(trial))
-            out = [False] * len(fingers)
+            out = np.full(K, np.inf)
             for k in which:
-                out[k] = lin._min_distance(poses, touch, finger_geoms[k]) <= touch
+                out[k] = lin._min_distance(poses, np.inf, finger_geoms[k])
             return out
 
-        everyone = set(range(len(fingers)))
-        at_zero = touching([0.0] * len(fingers), everyone)
-        at_end = touching([cfg.squeeze_search_rad] * len(fingers), everyone)
-        lo, hi = np.zeros(len(fingers)), np.full(len(fingers), cfg.squeeze_search_rad)
-        searching = {k for k in everyone if not at_zero[k] and at_end[k]}
-        for _ in range(cfg.squeeze_search_steps if searching else 0):  # 10 steps: 0.5 rad / 1024, 0.05 mm at a fingertip
-            mid = 0.5 * (lo + hi)
-            hit = touching(np.where([k in searching for k in range(len(fingers))], mid, 0.0), searching)
+        everyone = range(K)
+        at_zero = distances(np.zeros(K), everyone)
+        at_end = distances(np.full(K, cfg.squeeze_search_rad), everyone)
+        # brackets: the finger is farther than ``touch`` at lo and within it at hi
+        lo, hi = np.zeros(K), np.full(K, cfg.squeeze_search_rad)
+        g_lo, g_hi = at_zero - touch, at_end - touch  # the values regula falsi uses (Illinois: halved)
+        d_hi = at_end.copy()  # the finger's distance at hi
+        searching = {k for k in everyone if g_lo[k] > 0 and g_hi[k] <= 0}
+        side = np.zeros(K)  # the bracket end kept last time (−1 lo, +1 hi): Illinois halves its value when kept twice
+        bisect = np.zeros(K, dtype=bool)  # the last step did not halve the bracket: bisect next
+        for _ in range(2 * cfg.squeeze_search_steps):
+            searching = {k for k in searching if not (d_hi[k] >= 0.5 * touch or hi[k] - lo[k] < _SQUEEZE_ANGLE_TOL)}
+            if not searching:
+                break
+            trial, width = np.zeros(K), hi - lo
             for k in searching:
-                lo[k], hi[k] = (lo[k], mid[k]) if hit[k] else (mid[k], hi[k])
+                a = hi[k] - g_hi[k] * width[k] / (g_hi[k] - g_lo[k])
+                # a step that lands on (or next to) an end of the bracket bisects instead
+                inside = lo[k] + 0.01 * width[k] < a < hi[k] - 0.01 * width[k]
+                trial[k] = a if inside and not bisect[k] else lo[k] + 0.5 * width[k]
+            d = distances(trial, searching)
+            for k in searching:
+                g = d[k] - touch
+                if g <= 0:  # touches: the new hi
+                    hi[k], g_hi[k], d_hi[k] = trial[k], g, d[k]
+                    if side[k] == 1:
+                        g_lo[k] *= 0.5
+                    side[k] = 1
+                else:
+                    lo[k], g_lo[k] = trial[k], g
+                    if side[k] == -1:
+                        g_hi[k] *= 0.5
+                    side[k] = -1
+                bisect[k] = hi[k] - lo[k] > 0.5 * width[k]
         out = []
         for k, (_, idx) in enumerate(fingers):
-            if at_zero[k]:
+            if at_zero[k] <= touch:
                 out.append((idx, 0.0, True))
-            elif k in searching:
+            elif at_end[k] <= touch:
                 out.append((idx, float(hi[k]), True))
             else:
                 out.append((idx, cfg.squeeze_search_rad, False))
