@@ -300,6 +300,10 @@ class RefineProblem:
             "ipopt.min_refinement_steps": 0,
             "ipopt.mu_init": cfg.ipopt_mu_init,
             "ipopt.mu_strategy": cfg.ipopt_mu_strategy,
+            "ipopt.acceptable_tol": cfg.ipopt_acceptable_tol,
+            "ipopt.acceptable_iter": int(cfg.ipopt_acceptable_iter),
+            "ipopt.acceptable_constr_viol_tol": cfg.ipopt_constr_viol_tol,
+            "ipopt.obj_scaling_factor": cfg.ipopt_obj_scaling,
         }
         opts.update({f"ipopt.{k}": v for k, v in cfg.ipopt_extra})
         # two solvers of the same NLP: a solve given multipliers starts from them (IPOPT's

@@ -468,6 +468,29 @@ def test_pregrasp_keeps_fingers_out_of_one_another(allegro_problem, box):
     np.testing.assert_allclose(pos, t - tries[0][1] * n, atol=1e-12)
 
 
+def test_an_acceptable_stop_holds_the_constraints_as_a_solved_one(allegro_problem, box):
+    """IPOPT stops at the first acceptable iterate (``ipopt_acceptable_iter`` 1): that iterate
+    violates no constraint by more than ``ipopt_constr_viol_tol``, and without the acceptable
+    stop IPOPT goes on to an optimum of the same problem whose objective is under 0.1 % lower."""
+    pr, cfg = allegro_problem, allegro_problem.config
+    assert cfg.ipopt_acceptable_iter == 1
+    ref = Refiner(pr.hand, box, problem=pr)
+    state = state_from_grasp(*palm_facing(pr.hand, 0.03, 0.005))  # 5 mm from the box
+    p = ref.linearizer.parameters(state, state)
+    x0 = pr.feasible_slacks(ref._x(state), p)
+    lbx, ubx = pr.x_bounds(x0)
+    out = pr.solve(x0, p, lbx, ubx)
+    assert out["return_status"] == "Solved_To_Acceptable_Level"
+    violation = np.maximum(pr.lbg - out["g"], out["g"] - pr.ubg).max()
+    assert violation <= cfg.ipopt_constr_viol_tol
+    assert np.all(out["x"] >= lbx) and np.all(out["x"] <= ubx)
+    strict = RefineProblem(pr.hand, dataclasses.replace(cfg, ipopt_acceptable_iter=0))
+    full = strict.solve(x0, p, lbx, ubx)
+    assert full["return_status"] == "Solve_Succeeded"
+    assert full["iterations"] > out["iterations"]
+    assert full["f"] <= out["f"] <= full["f"] + 1e-3 * abs(full["f"])
+
+
 def test_a_solve_can_be_saved_and_reproduced(allegro_problem, linearized, tmp_path):
     pr = allegro_problem
     ref, state, p, _ = linearized
@@ -570,6 +593,10 @@ def test_bad_config():
         RefineConfig(ipopt_warm_start=1)
     with pytest.raises(InvalidConfig, match="repair_max_outer_recovery"):
         RefineConfig(repair_max_outer_recovery=0)
+    with pytest.raises(InvalidConfig, match="ipopt_acceptable_iter"):
+        RefineConfig(ipopt_acceptable_iter=-1)
+    with pytest.raises(InvalidConfig, match="ipopt_obj_scaling"):
+        RefineConfig(ipopt_obj_scaling=0.0)
 
 
 def test_config_from_its_dict_form():
