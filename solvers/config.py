@@ -138,8 +138,9 @@ class RefineConfig:
     squeeze_sync_ratio: float = 0.5
     repair_residual: float = 0.1
     repair_lambda_wrench: float = 100.0
-    # 1 rather than 2 (with the IPOPT stopping rule below): judged success 64.0 % against
-    # 64.4 %, a 21 % lower median time (528 seeds; see ipopt_acceptable_tol)
+    # 1 rather than 2 (with the IPOPT stopping rule below): on the Allegro benchmark judged
+    # success 64.0 % against 64.4 % with a 21 % lower median time (528 seeds). LEAP loses more:
+    # 42.9 % against 48.8 % (two draws of 120 seeds), 44.6 % with repair_max_outer 1 alone
     repair_max_outer: int = 1
     repair_max_outer_recovery: int = 12
     pregrasp_tries: tuple[tuple[float, float], ...] = ((0.05, 0.0), (0.05, 0.005), (0.1, 0.01), (0.2, 0.02), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
