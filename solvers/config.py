@@ -50,10 +50,11 @@ class RefineConfig:
     ``obj_scaling_factor`` (the objective is of order 10–100 at the start);
     ``ipopt_warm_start``: start each
     solve after the first from the previous linearization's multipliers (IPOPT's
-    ``warm_start_init_point``; off, IPOPT computes its own: 18 % fewer iterations and 10 % less
-    time per grasp on the benchmark, but 58.5 % judged success against 60.5 % over two draws of
-    176 seeds). The first solve of a grasp (and of its repair) has no multipliers to start from
-    and always starts from IPOPT's own initial point. ``ipopt_extra``: further (option, value)
+    ``warm_start_init_point``; off, IPOPT computes its own: 2 % fewer iterations per grasp
+    on the benchmark, but 62.7 % judged success against 64.0 %, 528 seeds, measured with
+    ``repair_max_outer`` 2 and IPOPT's own stopping rule). The first solve of a grasp (and of
+    its repair) has no multipliers to start from and always starts from IPOPT's own initial
+    point. ``ipopt_extra``: further (option, value)
     pairs.
     ``jit``: compile the problem's functions with the system C compiler (about 25 s once per hand
     and configuration, then cached; about 15 % less time per grasp, bitwise the same iterates):
@@ -71,9 +72,9 @@ class RefineConfig:
     Squeeze (``squeeze``): each finger's closing joints close until the finger touches the
     object (within ``squeeze_touch_m``; searched up to ``squeeze_search_rad`` by regula falsi
     on the finger's distance, safeguarded so that the bracket shrinks at least as fast as by
-    ``squeeze_search_steps`` bisections, see ``Refiner.closures_to_contact``); then ``"balanced"``: joints offset by
-    τ / ``squeeze_kp`` (the protocol's actuator gain), τ the torques of contact forces that
-    balance on the object — each finger pushing ``squeeze_force_n`` along its normals plus
+    ``squeeze_search_steps`` bisections, see ``Refiner.closures_to_contact``); then
+    ``"balanced"``: joints offset by τ / ``squeeze_kp`` (the protocol's actuator gain), τ the
+    torques of contact forces that balance on the object — each finger pushing ``squeeze_force_n`` along its normals plus
     whatever of its friction cone (μ ``squeeze_friction``, ``squeeze_cone_edges`` edges) balance
     needs, contacts being the hand bodies within ``squeeze_contact_gap_m``, least squares
     regularized by ``squeeze_regularization`` (N of net wrench traded for 1 N of added force:
