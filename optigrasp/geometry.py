@@ -372,25 +372,19 @@ class ObjectGeometry:
         gap = np.maximum(0.0, np.maximum(self._piece_lo - hi, lo - self._piece_hi))
         return np.sqrt(np.einsum("gpi,gpi->gp", gap, gap))
 
-    def shape_distance(self, shape, T: np.ndarray, reach: float, cutoff: float = np.inf, box_distances=None, witness: bool = True,
-                       bounds=None):
+    def shape_distance(self, shape, T: np.ndarray, reach: float, cutoff: float = np.inf, witness: bool = True, bounds=None):
         """Smallest signed distance of a coal ``shape`` at pose ``T`` to the convex pieces.
 
         Pieces whose bounding box is farther than ``reach`` (the shape's bounding radius about its
         origin) plus ``cutoff`` from the shape's origin are skipped, and so are those that cannot
         beat the best distance found (nearest boxes first). Returns (distance m, point on the
         shape, point on the object, unit normal from shape to object, piece index), or
-        (inf, None, None, None, -1) when every piece was skipped. ``box_distances``: the
-        shape origin's :meth:`piece_box_distances`, when already computed. ``witness=False``:
+        (inf, None, None, None, -1) when every piece was skipped. ``witness=False``:
         the distance and piece only (points and normal None), the same distance in less time.
         ``bounds``: (P,) lower bounds of the distances to the pieces, in place of the box
         distances less ``reach`` (any valid bounds give the same distance; tighter ones skip more).
         """
-        if bounds is None:
-            box = self.piece_box_distances(T[:3, 3]) if box_distances is None else box_distances
-            bound = box - reach  # lower bounds of the distances
-        else:
-            bound = bounds
+        bound = self.piece_box_distances(T[:3, 3]) - reach if bounds is None else bounds
         best = (np.inf, None, None, None, -1)
         if not bound.min(initial=np.inf) <= cutoff:  # every piece is beyond the cutoff
             return best

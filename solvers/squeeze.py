@@ -67,11 +67,11 @@ def grasp_contacts(hand, obj, wrist_pos, wrist_quat, joints, reach: np.ndarray, 
     poses = hand.geom_poses(wrist_pos, wrist_quat, joints)
     finger_of_geom = {g: k for k, f in enumerate(hand.fingers) for g in f.geoms}
     best = {}
-    box = obj.piece_box_distances(poses[:, :3, 3])
-    near = box.min(axis=1) - reach <= contact_gap_m  # the others are farther than the gap
+    bound = obj.piece_box_distances(poses[:, :3, 3]) - reach[:, None]  # (G, P) lower bounds of the distances
+    near = bound.min(axis=1) <= contact_gap_m  # the others are farther than the gap
     for gi in np.flatnonzero(near):
         geom = hand.geoms[gi]
-        d, p_hand, _, n, _ = obj.shape_distance(geom.shape, poses[gi], reach[gi], contact_gap_m, box[gi])
+        d, p_hand, _, n, _ = obj.shape_distance(geom.shape, poses[gi], reach[gi], contact_gap_m, bounds=bound[gi])
         if d <= contact_gap_m and (geom.body not in best or d < best[geom.body][0]):
             best[geom.body] = (d, gi, np.asarray(p_hand, dtype=float), np.asarray(n, dtype=float))
     bodies = np.array(sorted(best), dtype=int)
