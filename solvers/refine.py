@@ -137,6 +137,7 @@ class Refiner:
             else:
                 for key in _EFFORT:
                     best[key] = rep[key]
+        best = self._synchronize(best)
         best["pregrasp"], best["pregrasp_penetration"] = self.pregrasp(best["wrist_pos"], best["wrist_quat"], best["joints"])
         best["seconds"] = time.perf_counter() - t_start
         return best
@@ -203,8 +204,8 @@ class Refiner:
         return check.penetration <= self.config.epsilon_m and check.self_penetration <= self.config.self_epsilon_m
 
     def _finish(self, solved: dict, before) -> dict:
-        """Status and squeeze of a solved grasp (its pregrasp is computed once, for the grasp kept)."""
-        cfg = self.config
+        """Status and squeeze of a solved grasp (its synchronized posture and pregrasp are computed
+        once, for the grasp kept: see :meth:`_synchronize`)."""
         state, after = solved["state"], solved["after"]
         t, q, th = state.wrist_pos, state.wrist_quat, state.theta
         if not self._free(after):
@@ -214,20 +215,30 @@ class Refiner:
         else:
             status = "solver_failed"
         squeeze, forces, contact = self._squeeze(t, q, th)
-        if cfg.squeeze_sync_ratio > 0 and forces is not None:
-            # every touching finger stops short of contact by a fixed share of its squeeze
-            # offset: along the judge's linear ramp all fingers then meet the object at the same
-            # moment and their forces grow in proportion, balanced throughout (a finger arriving
-            # first spins a light free object before the others hold it)
-            synced = self.hand.clip_joints(contact - cfg.squeeze_sync_ratio * (squeeze - contact))
-            check = self.linearizer.exact_check(t, q, synced)
-            if check.penetration == 0.0 and check.self_penetration <= cfg.self_epsilon_m:
-                th, after = synced, check
         return {
             **solved, "wrist_pos": t, "wrist_quat": q, "joints": th,
-            "squeeze_joints": squeeze, "grip_residual": forces.relative_residual if forces is not None else np.nan,
+            "squeeze_joints": squeeze, "contact_joints": contact, "balanced": forces is not None,
+            "grip_residual": forces.relative_residual if forces is not None else np.nan,
             "status": status, "before": before, "after": after,
         }
+
+    def _synchronize(self, best: dict) -> dict:
+        """``best`` with its joints stopped short of contact (``config.squeeze_sync_ratio``), when
+        its squeeze is balanced and that posture is free of the object and of itself.
+
+        Every touching finger stops short of contact by a fixed share of its squeeze offset:
+        along the judge's linear ramp all fingers then meet the object at the same moment and
+        their forces grow in proportion, balanced throughout (a finger arriving first spins a
+        light free object before the others hold it). Applied once, to the grasp kept (a repair
+        compares and starts from the solved posture)."""
+        cfg = self.config
+        if cfg.squeeze_sync_ratio > 0 and best["balanced"]:
+            contact = best["contact_joints"]
+            synced = self.hand.clip_joints(contact - cfg.squeeze_sync_ratio * (best["squeeze_joints"] - contact))
+            check = self.linearizer.exact_check(best["wrist_pos"], best["wrist_quat"], synced)
+            if check.penetration == 0.0 and check.self_penetration <= cfg.self_epsilon_m:
+                best["joints"], best["after"] = synced, check
+        return best
 
     def squeeze(self, t, q, th) -> np.ndarray:
         """Squeeze joint targets (``config.squeeze``); see :meth:`squeeze_with_forces`."""
