@@ -271,20 +271,27 @@ class Linearizer:
             value, body, point = np.concatenate(value), np.concatenate(body), np.concatenate(point)
             normal, offset = np.concatenate(normal), np.concatenate(offset)
             order = np.argsort(value, kind="stable")  # most critical rows first
-            body_sorted = body[order]
+            rows_of: dict[int, list[int]] = {}  # per link its rows, most critical first
+            for r, b in zip(order.tolist(), body[order].tolist()):
+                rows_of.setdefault(b, []).append(r)
+            # the duplicate test below reads points and normals as Python floats: it runs on
+            # every row a link considers, where numpy's per-call cost would dominate
+            points_l, normals_l, cos = point.tolist(), normal.tolist(), cfg.plane_dedup_cos
             for b, slots in self._slots.items():  # each link fills its own slots, in that order
                 slots = list(slots)
                 chosen = []  # (point, normal) in the link's slots
-                for r in order[body_sorted == b]:
+                for r in rows_of.get(b, ()):
                     if not slots:
                         break
                     # a link touching many small pieces gets nearly parallel planes for the same
                     # point (within 0.1 mm): the first, the strictest here, stands for them all
-                    if any(normal[r] @ n2 > cfg.plane_dedup_cos and np.sum((point[r] - p2) ** 2) < 1e-8 for p2, n2 in chosen):
+                    pt_r, nm_r = points_l[r], normals_l[r]
+                    if any(nm_r[0] * n2[0] + nm_r[1] * n2[1] + nm_r[2] * n2[2] > cos
+                           and (pt_r[0] - p2[0]) ** 2 + (pt_r[1] - p2[1]) ** 2 + (pt_r[2] - p2[2]) ** 2 < 1e-8 for p2, n2 in chosen):
                         continue
                     c = slots.pop(0)
                     pen_point[c], pen_normal[c], pen_offset[c] = point[r], normal[r], offset[r]
-                    chosen.append((point[r], normal[r]))
+                    chosen.append((pt_r, nm_r))
 
         # wrench term: per finger its touch point (the candidate nearest the surface), that
         # point's surface normal and tangents; active when within ``wrench_active_m``
