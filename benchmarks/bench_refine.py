@@ -9,11 +9,12 @@ DexGraspBench's hand-built reference grasps (../shared/judge-cases, when present
 perturbed once (fixed seed) by a wrist translation N(0, 1.5 cm) per axis clipped to 3 cm, a
 wrist rotation N(0, 8°) per axis and joint noise N(0, 0.1 rad) — seeds within 3 cm of the
 object (``--perturbation-seed``, default 2026, fixes the draw; several seeds pool their
-draws). Rows: ``unrefined`` (the perturbed seeds as they are), ``default`` (RefineConfig()),
+draws). Rows: ``unrefined`` (the perturbed seeds as they are), ``default`` (the hand's defaults,
+``RefineConfig.for_hand``; every other row changes fields of them),
 ``seed`` (DVGG's literal terms: contact energy above 2 cm, proximity, penetration constraints;
 no touch or opposition term), ``delta`` (the default without the balanced squeeze and the grasp
 clearance: fingers squeeze 10° past contact), ``wrench`` (the wrench term on, the opposition term
-off), and any RefineConfig JSON given with ``--row NAME=JSON``. Figures per row:
+off), and any RefineConfig fields given as JSON with ``--row NAME=JSON``. Figures per row:
 median and 90th-percentile seconds per refined grasp on one core, outer and IPOPT iterations,
 penetration before/after (exact, coal) and at the pregrasp, share of grasps with judged
 penetration ≤ 1 mm at grasp and pregrasp, and judged success (PROTOCOL.md §1, fc setting);
@@ -79,25 +80,26 @@ def main() -> int:
     from optigrasp.solvers.config import RefineConfig
     from optigrasp.solvers.refine import Refiner
 
+    ds = GraspDataset(args.dataset)
+    hand = load_hand(ds.hand)
+    # every row is the hand's defaults (RefineConfig.for_hand) with its own fields over them
     builtin = {
-        "default": RefineConfig(),
-        "seed": RefineConfig(lambda_touch=0.0, lambda_opposition=0.0),
-        "delta": RefineConfig(squeeze="delta", grasp_clearance_m=0.0),
-        "wrench": RefineConfig(lambda_wrench=10.0, lambda_opposition=0.0),
+        "default": {},
+        "seed": {"lambda_touch": 0.0, "lambda_opposition": 0.0},
+        "delta": {"squeeze": "delta", "grasp_clearance_m": 0.0},
+        "wrench": {"lambda_wrench": 10.0, "lambda_opposition": 0.0},
     }
     wanted = [r for r in args.rows.split(",") if r]
     unknown = sorted(set(wanted) - set(builtin))
     if unknown:
         parser.error(f"unknown row(s) {', '.join(unknown)}; built-in rows: {', '.join(builtin)}")
-    rows_cfg = {name: builtin[name] for name in wanted}
+    rows_cfg = {name: RefineConfig.for_hand(hand, builtin[name]) for name in wanted}
     for spec in args.row:
         name, js = spec.split("=", 1)
-        rows_cfg[name] = RefineConfig(**json.loads(js))
+        rows_cfg[name] = RefineConfig.for_hand(hand, json.loads(js))
     if args.no_jit:
         rows_cfg = {name: dataclasses.replace(cfg, jit=False) for name, cfg in rows_cfg.items()}
     compiled = {}  # per row: whether its NLP functions ran compiled
-    ds = GraspDataset(args.dataset)
-    hand = load_hand(ds.hand)
     try:
         draws = [int(v) for v in args.perturbation_seed.split(",")]
     except ValueError:

@@ -149,8 +149,9 @@ def _cmd_eval(args) -> int:
     return 0
 
 
-def _refine_config(args):
-    """The RefineConfig of ``--config FILE`` (JSON of RefineConfig fields) and ``--set NAME=VALUE``."""
+def _refine_fields(args) -> dict:
+    """The RefineConfig fields of ``--config FILE`` (JSON of RefineConfig fields) and ``--set
+    NAME=VALUE``, checked (a bad field or value raises InvalidConfig before any file is read)."""
     from optigrasp.errors import InvalidConfig
     from optigrasp.solvers.config import RefineConfig
 
@@ -172,7 +173,8 @@ def _refine_config(args):
             fields[name] = json.loads(value)
         except json.JSONDecodeError:
             fields[name] = value  # a bare word, e.g. squeeze=delta
-    return RefineConfig.from_dict(fields)
+    RefineConfig.from_dict(fields)
+    return fields
 
 
 def _cmd_refine(args) -> int:
@@ -180,8 +182,11 @@ def _cmd_refine(args) -> int:
 
     from optigrasp.solvers.refine import refine
 
-    config = _refine_config(args)
+    from optigrasp.solvers.config import RefineConfig
+
+    fields = _refine_fields(args)
     grasps, hand = _load_grasps(args.grasps, args.hand)
+    config = RefineConfig.for_hand(hand, fields)  # the hand's defaults, the given fields over them
     obj, obj_spec = _object_geometry(args.object)
     result = refine(hand, obj, grasps, config, workers=args.workers, progress=not args.json and sys.stderr.isatty())
     src = pathlib.Path(args.grasps).with_suffix("")

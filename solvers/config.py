@@ -1,5 +1,7 @@
 """Settings of the refinement NLP. Every field has its unit; defaults are what the benchmark
-(benchmarks/bench_refine.py) runs."""
+(benchmarks/bench_refine.py) runs. A hand can depart from them where its own benchmark says so
+(:data:`HAND_DEFAULTS`, :meth:`RefineConfig.for_hand`): the refinement's entry points use the
+hand's defaults when given no config."""
 
 from __future__ import annotations
 
@@ -7,7 +9,18 @@ import dataclasses
 
 from optigrasp.errors import InvalidConfig
 
-__all__ = ["RefineConfig"]
+__all__ = ["RefineConfig", "HAND_DEFAULTS"]
+
+# Per hand, the fields whose default differs from RefineConfig's, each measured on that hand's
+# benchmark (benchmarks/bench_refine.py --dataset assets/datasets/leap --max-grasps 120
+# --perturbation-seed 2026,7: 240 seeds on its training objects). LEAP keeps IPOPT's own
+# stopping rule, an unscaled objective and two repair linearizations: judged success 48.8 %
+# against 42.9 % with the general defaults (45.4 % with repair_max_outer 2 alone), status ok
+# 98.8 % against 97.1 %, for 18 % more IPOPT iterations per grasp (76.7 against 64.9). A hand
+# not listed (Shadow: no benchmark dataset yet) takes the general defaults.
+HAND_DEFAULTS: dict[str, dict] = {
+    "leap": {"repair_max_outer": 2, "ipopt_acceptable_iter": 0, "ipopt_obj_scaling": 1.0},
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,8 +153,8 @@ class RefineConfig:
     repair_residual: float = 0.1
     repair_lambda_wrench: float = 100.0
     # 1 rather than 2 (with the IPOPT stopping rule below): on the Allegro benchmark judged
-    # success 64.0 % against 64.4 % with a 21 % lower median time (528 seeds). LEAP loses more:
-    # 42.9 % against 48.8 % (two draws of 120 seeds), 44.6 % with repair_max_outer 1 alone
+    # success 64.0 % against 64.4 % with a 21 % lower median time (528 seeds). LEAP loses more
+    # (42.9 % against 45.4 % with 2, two draws of 120 seeds): its default is 2 (HAND_DEFAULTS)
     repair_max_outer: int = 1
     repair_max_outer_recovery: int = 12
     pregrasp_tries: tuple[tuple[float, float], ...] = ((0.05, 0.0), (0.05, 0.005), (0.1, 0.01), (0.2, 0.02), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
@@ -214,6 +227,13 @@ class RefineConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+    @classmethod
+    def for_hand(cls, hand, fields: dict | None = None) -> "RefineConfig":
+        """The defaults for ``hand`` (a HandModel or its name; :data:`HAND_DEFAULTS`), with
+        ``fields`` (as for :meth:`from_dict`) over them."""
+        name = hand if isinstance(hand, str) else hand.name
+        return cls.from_dict({**HAND_DEFAULTS.get(name, {}), **(fields or {})})
 
     @classmethod
     def from_dict(cls, fields: dict) -> "RefineConfig":

@@ -92,7 +92,7 @@ class RefineProblem:
 
     def __init__(self, hand, config: RefineConfig | None = None):
         self.hand = hand
-        self.config = cfg = config or RefineConfig()
+        self.config = cfg = config or RefineConfig.for_hand(hand)
         tree = hand.tree
         n, nb = hand.n_joints, tree.n_bodies
         cand = hand.contact_candidates

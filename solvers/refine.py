@@ -92,11 +92,12 @@ class RefineResult:
 
 
 class Refiner:
-    """Refines grasps of one hand on one object; the problem is built once per hand."""
+    """Refines grasps of one hand on one object; the problem is built once per hand (``config``
+    None: the hand's defaults, ``RefineConfig.for_hand``)."""
 
     def __init__(self, hand, obj, config: RefineConfig | None = None, problem: RefineProblem | None = None):
         self.hand, self.obj = hand, obj
-        self.config = config or RefineConfig()
+        self.config = config or RefineConfig.for_hand(hand)
         self.problem = problem if problem is not None else _problem(hand, self.config)
         self.linearizer = Linearizer(self.problem, obj)
         self._repair = None  # (problem, linearizer) of the repair solve
@@ -462,12 +463,13 @@ def _worker_run(indices):
 
 
 def refine(hand, obj, grasps: GraspSet, config: RefineConfig | None = None, workers: int = 1, progress: bool = False) -> RefineResult:
-    """Refine ``grasps`` of ``hand`` on ``obj`` (an ObjectGeometry; grasps in its frame).
+    """Refine ``grasps`` of ``hand`` on ``obj`` (an ObjectGeometry; grasps in its frame);
+    ``config`` None: the hand's defaults (``RefineConfig.for_hand``).
 
     With ``workers`` > 1 the grasps are spread over processes (fork); each grasp's refinement
     depends only on that grasp, so the result does not depend on the number of workers.
     """
-    config = config or RefineConfig()
+    config = config or RefineConfig.for_hand(hand)
     from optigrasp.evaluation.judge import _check  # same hand/joint check as the judge
 
     _check(hand, grasps)

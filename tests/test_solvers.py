@@ -11,6 +11,7 @@ import trimesh
 
 from optigrasp import GraspSet
 from optigrasp.errors import InvalidConfig
+from optigrasp.hands import load_hand
 from optigrasp.geometry import ObjectGeometry
 from optigrasp.rotations import rotvec_to_matrix, matrix_to_quat
 from optigrasp.solvers.config import RefineConfig
@@ -611,6 +612,37 @@ def test_config_from_its_dict_form():
         RefineConfig.from_dict([("epsilon_m", 0.001)])
     with pytest.raises(InvalidConfig, match="solver_margin_m"):
         RefineConfig.from_dict({"self_epsilon_m": 0.0})  # the solver's margin must fit inside it
+
+
+def test_a_hand_takes_the_general_defaults_with_its_measured_departures():
+    """RefineConfig.for_hand: the general defaults, with HAND_DEFAULTS' fields for the hand and
+    the given fields over both."""
+    from optigrasp.solvers.config import HAND_DEFAULTS
+
+    assert RefineConfig.for_hand("allegro") == RefineConfig() == RefineConfig.for_hand("shadow")
+    leap = RefineConfig.for_hand(load_hand("leap"))
+    assert leap == dataclasses.replace(RefineConfig(), **HAND_DEFAULTS["leap"]) != RefineConfig()
+    assert RefineConfig.for_hand("leap", {"max_outer": 3}) == dataclasses.replace(leap, max_outer=3)
+    assert RefineConfig.for_hand("leap", {"repair_max_outer": 1}).repair_max_outer == 1  # the given fields win
+    with pytest.raises(InvalidConfig, match="unknown RefineConfig field.*lambda_foo"):
+        RefineConfig.for_hand("leap", {"lambda_foo": 1.0})
+
+
+def test_a_refinement_without_config_runs_the_hand_defaults():
+    """refine(hand, obj, grasps) with no config: the hand's defaults, as its result and the
+    refined grasps' metadata record."""
+    import pathlib
+
+    from optigrasp.dataset import GraspDataset
+    from optigrasp.objects import load_object
+
+    ds = GraspDataset(pathlib.Path(__file__).resolve().parents[1] / "assets" / "datasets" / "leap")
+    hand = load_hand(ds.hand)
+    name = ds.objects[0]
+    grasps = ds.load_shard(name, ds.shard_indices(name)[0]).grasps.subset(slice(0, 1))
+    res = refine(hand, load_object(name), grasps)
+    assert res.config == RefineConfig.for_hand("leap")
+    assert RefineConfig.from_dict(res.grasps.meta["refinement"]["config"]) == res.config
 
 
 def json_roundtrip(d):
