@@ -52,6 +52,7 @@ class PinocchioKinematics:
             )
         self.model = model
         self.data = model.createData()
+        self._frames = [int(f) for f in self.frame_ids]
 
     def configuration(self, wrist_pos: np.ndarray, wrist_quat: np.ndarray, joints: np.ndarray) -> np.ndarray:
         """Pinocchio configuration vector [t, quat xyzw, joints − ref] of one grasp."""
@@ -64,4 +65,10 @@ class PinocchioKinematics:
     def body_poses(self, wrist_pos: np.ndarray, wrist_quat: np.ndarray, joints: np.ndarray) -> np.ndarray:
         """World (object-frame) 4×4 poses (nb, 4, 4) of every body of the tree."""
         pin.framesForwardKinematics(self.model, self.data, self.configuration(wrist_pos, wrist_quat, joints))
-        return np.stack([self.data.oMf[int(f)].homogeneous for f in self.frame_ids])
+        # read into one preallocated array (the forward kinematics takes ~1 µs, reading the
+        # placements out of Pinocchio most of the call: this way a third less than np.stack)
+        out = np.empty((len(self._frames), 4, 4))
+        oMf = self.data.oMf
+        for i, f in enumerate(self._frames):
+            out[i] = oMf[f].homogeneous
+        return out
