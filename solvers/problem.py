@@ -257,6 +257,7 @@ class RefineProblem:
             ubg.append(np.full(int(expr.numel()), hi))
         g = ca.vertcat(*parts)
         self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
+        self._lbg_dm, self._ubg_dm = ca.DM(self.lbg.tolist()), ca.DM(self.ubg.tolist())  # passed to every solve
         self.ng = int(g.numel())
 
         # term functions, for inspection and derivative tests
@@ -345,7 +346,7 @@ class RefineProblem:
         n, N, C = self.n_joints, self.n_contacts, self.n_pen
         x = np.array(x, dtype=float)
         x[6 + n :] = 0.0
-        g = np.array(self.terms["constraints"](x, p)).ravel()
+        g = _array(self.terms["constraints"](x.tolist(), _floats(p)))
         short = np.maximum(0.0, self.lbg - g)
         ce, pen, slf = self.rows["contact_energy"], self.rows["penetration"], self.rows["self_collision"]
         x[6 + n : 6 + n + N] = short[ce] + 1e-4
@@ -375,21 +376,24 @@ class RefineProblem:
         objective, constraint values, IPOPT's stats and the wall time of the call (``seconds``;
         of which ``function_seconds`` in the NLP's function evaluations)."""
         sc = self.x_scale
-        args = dict(x0=np.asarray(x0) / sc, p=p, lbx=np.asarray(lbx) / sc, ubx=np.asarray(ubx) / sc, lbg=self.lbg, ubg=self.ubg)
+        # arguments as lists of floats: CasADi reads a numpy array element by element through
+        # numpy scalars, about twice as slow (0.2 ms per solve, most of it the parameter vector)
+        args = dict(x0=(np.asarray(x0) / sc).tolist(), p=_floats(p), lbx=(np.asarray(lbx) / sc).tolist(),
+                    ubx=(np.asarray(ubx) / sc).tolist(), lbg=self._lbg_dm, ubg=self._ubg_dm)
         solver = self.cold_solver
         if lam_x0 is not None:
-            args["lam_x0"], args["lam_g0"] = np.asarray(lam_x0) * sc, lam_g0
+            args["lam_x0"], args["lam_g0"] = (np.asarray(lam_x0) * sc).tolist(), _floats(lam_g0)
             solver = self.solver
         t_start = time.perf_counter()
         out = solver(**args)
         seconds = time.perf_counter() - t_start
         stats = solver.stats()
         return {
-            "x": np.array(out["x"]).ravel() * sc,
-            "lam_x": np.array(out["lam_x"]).ravel() / sc,
-            "lam_g": np.array(out["lam_g"]).ravel(),
+            "x": _array(out["x"]) * sc,
+            "lam_x": _array(out["lam_x"]) / sc,
+            "lam_g": _array(out["lam_g"]),
             "f": float(out["f"]),
-            "g": np.array(out["g"]).ravel(),
+            "g": _array(out["g"]),
             "return_status": stats.get("return_status", "unknown"),
             "success": bool(stats.get("success", False)),
             "iterations": int(stats.get("iter_count", 0)),
@@ -412,6 +416,16 @@ class RefineProblem:
         out["hand"] = str(out["hand"])
         out["config"] = RefineConfig.from_dict(json.loads(str(out["config"])))
         return out
+
+
+def _floats(v) -> list[float]:
+    """A vector as a list of floats (what CasADi converts fastest)."""
+    return np.asarray(v, dtype=float).ravel().tolist()
+
+
+def _array(dm) -> np.ndarray:
+    """A CasADi DM vector as a flat numpy array (through its elements: faster than np.array)."""
+    return np.array(dm.elements(), dtype=float)
 
 
 # -O1: about 25 s to build the Allegro problem here; no contraction into fused multiply-adds, so
