@@ -324,7 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--object", required=True, help="the object's mesh file, or the name of a bundled object")
     p.add_argument("--hand", help="hand name (default: the one in the grasp file)")
     p.add_argument("--out", help="grasp file to write (default: GRASPS.refined.npz beside the input)")
-    p.add_argument("--config", help="JSON file of RefineConfig fields (the others keep their defaults)")
+    p.add_argument("--config", help="JSON file of RefineConfig fields (the others keep the hand's defaults)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="one RefineConfig field (JSON value); repeatable, after --config")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--json", action="store_true", help="print one JSON line of aggregates")
