@@ -93,11 +93,11 @@ class RefineResult:
 
 class Refiner:
     """Refines grasps of one hand on one object; the problem is built once per hand (``config``
-    None: the hand's defaults, ``RefineConfig.for_hand``)."""
+    None: the given problem's config, else the hand's defaults, ``RefineConfig.for_hand``)."""
 
     def __init__(self, hand, obj, config: RefineConfig | None = None, problem: RefineProblem | None = None):
         self.hand, self.obj = hand, obj
-        self.config = config or RefineConfig.for_hand(hand)
+        self.config = config or (problem.config if problem is not None else RefineConfig.for_hand(hand))
         self.problem = problem if problem is not None else _problem(hand, self.config)
         self.linearizer = Linearizer(self.problem, obj)
         self._repair = None  # (problem, linearizer) of the repair solve

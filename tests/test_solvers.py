@@ -630,7 +630,8 @@ def test_a_hand_takes_the_general_defaults_with_its_measured_departures():
 
 def test_a_refinement_without_config_runs_the_hand_defaults():
     """refine(hand, obj, grasps) with no config: the hand's defaults, as its result and the
-    refined grasps' metadata record."""
+    refined grasps' metadata record; Refiner(hand, obj, problem=...) with no config: the
+    problem's."""
     import pathlib
 
     from optigrasp.dataset import GraspDataset
@@ -640,9 +641,13 @@ def test_a_refinement_without_config_runs_the_hand_defaults():
     hand = load_hand(ds.hand)
     name = ds.objects[0]
     grasps = ds.load_shard(name, ds.shard_indices(name)[0]).grasps.subset(slice(0, 1))
-    res = refine(hand, load_object(name), grasps)
+    obj = load_object(name)
+    res = refine(hand, obj, grasps)
     assert res.config == RefineConfig.for_hand("leap")
     assert RefineConfig.from_dict(res.grasps.meta["refinement"]["config"]) == res.config
+    # a Refiner given a problem and no config runs the problem's config
+    problem = RefineProblem(hand, RefineConfig.for_hand("leap", {"max_outer": 3}))
+    assert Refiner(hand, obj, problem=problem).config is problem.config
 
 
 def json_roundtrip(d):
