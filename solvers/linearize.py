@@ -364,19 +364,32 @@ class Linearizer:
     def _min_distance(self, poses, cutoff: float, geoms=None) -> float:
         """:meth:`min_distance` of the geoms at ``poses`` (all of them), or of the geoms indexed
         by ``geoms`` only (``poses`` still of every geom)."""
-        idx = np.arange(len(poses)) if geoms is None else np.asarray(geoms, dtype=int)
-        piece_bound = self.piece_bounds(poses if geoms is None else poses[idx], geoms)
-        bound = piece_bound.min(axis=1, initial=np.inf)  # lower bounds of the geoms' distances
-        best = np.inf
-        for i in np.argsort(bound):  # nearest geoms first
-            if bound[i] > min(cutoff, best):  # neither this geom nor any after it can count
-                break
-            g = int(idx[i])
-            # pieces that cannot beat the best distance so far are skipped (nearest first)
-            d = self.obj.shape_distance(self.hand.geoms[g].shape, poses[g], self.reach[g], min(cutoff, best), witness=False,
-                                        bounds=piece_bound[i])[0]
-            best = min(best, d)
-        return best
+        return float(self._min_distances(poses, cutoff, [np.arange(len(poses)) if geoms is None else geoms])[0])
+
+    def _min_distances(self, poses, cutoff: float, groups) -> np.ndarray:
+        """Per group of geom indices (``poses`` of every geom): the smallest signed distance of
+        its geoms to the object, or inf when all are farther than ``cutoff``. The lower bounds
+        of all groups are computed at once."""
+        groups = [np.asarray(g, dtype=int) for g in groups]
+        idx = np.concatenate(groups) if groups else np.zeros(0, dtype=int)
+        piece_bound = self.piece_bounds(poses[idx], idx)
+        out = np.full(len(groups), np.inf)
+        start = 0
+        for k, g in enumerate(groups):
+            rows = slice(start, start + len(g))
+            start += len(g)
+            bound = piece_bound[rows].min(axis=1, initial=np.inf)  # lower bounds of the geoms' distances
+            best = np.inf
+            for i in np.argsort(bound):  # nearest geoms first
+                if bound[i] > min(cutoff, best):  # neither this geom nor any after it can count
+                    break
+                gi = int(g[i])
+                # pieces that cannot beat the best distance so far are skipped (nearest first)
+                d = self.obj.shape_distance(self.hand.geoms[gi].shape, poses[gi], self.reach[gi], min(cutoff, best), witness=False,
+                                            bounds=piece_bound[rows][i])[0]
+                best = min(best, d)
+            out[k] = best
+        return out
 
 
 def state_from_grasp(wrist_pos, wrist_quat, joints) -> GraspState:

@@ -305,8 +305,8 @@ class Refiner:
                 trial[idx] += a * closing[idx]
             poses = hand.geom_poses(t, q, hand.clip_joints(trial))
             out = np.full(K, np.inf)
-            for k in which:
-                out[k] = lin._min_distance(poses, np.inf, finger_geoms[k])
+            which = sorted(which)
+            out[which] = lin._min_distances(poses, np.inf, [finger_geoms[k] for k in which])
             return out
 
         everyone = range(K)
