@@ -180,9 +180,8 @@ def _refine_fields(args) -> dict:
 def _cmd_refine(args) -> int:
     import numpy as np
 
-    from optigrasp.solvers.refine import refine
-
     from optigrasp.solvers.config import RefineConfig
+    from optigrasp.solvers.refine import refine
 
     fields = _refine_fields(args)
     grasps, hand = _load_grasps(args.grasps, args.hand)

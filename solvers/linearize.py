@@ -376,9 +376,9 @@ class Linearizer:
         out = np.full(len(groups), np.inf)
         start = 0
         for k, g in enumerate(groups):
-            rows = slice(start, start + len(g))
+            bounds = piece_bound[start : start + len(g)]  # the group's rows
             start += len(g)
-            bound = piece_bound[rows].min(axis=1, initial=np.inf)  # lower bounds of the geoms' distances
+            bound = bounds.min(axis=1, initial=np.inf)  # lower bounds of the geoms' distances
             best = np.inf
             for i in np.argsort(bound):  # nearest geoms first
                 if bound[i] > min(cutoff, best):  # neither this geom nor any after it can count
@@ -386,7 +386,7 @@ class Linearizer:
                 gi = int(g[i])
                 # pieces that cannot beat the best distance so far are skipped (nearest first)
                 d = self.obj.shape_distance(self.hand.geoms[gi].shape, poses[gi], self.reach[gi], min(cutoff, best), witness=False,
-                                            bounds=piece_bound[rows][i])[0]
+                                            bounds=bounds[i])[0]
                 best = min(best, d)
             out[k] = best
         return out
