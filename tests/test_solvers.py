@@ -11,8 +11,8 @@ import trimesh
 
 from optigrasp import GraspSet
 from optigrasp.errors import InvalidConfig
-from optigrasp.hands import load_hand
 from optigrasp.geometry import ObjectGeometry
+from optigrasp.hands import load_hand
 from optigrasp.rotations import rotvec_to_matrix, matrix_to_quat
 from optigrasp.solvers.config import RefineConfig
 from optigrasp.solvers.linearize import GraspState, state_from_grasp
@@ -27,8 +27,6 @@ def box():
 
 @pytest.fixture(scope="module")
 def allegro_problem():
-    from optigrasp.hands import load_hand
-
     return RefineProblem(load_hand("allegro"))
 
 
@@ -283,8 +281,6 @@ def test_hand_a_few_centimetres_away_is_pulled_into_the_band(allegro_problem, bo
 
 
 def test_joint_limits_and_couplings_hold():
-    from optigrasp.hands import load_hand
-
     hand = load_hand("shadow")
     obj = ObjectGeometry.from_mesh(trimesh.creation.box([0.06, 0.06, 0.06]))
     rng = np.random.default_rng(2)
