@@ -25,6 +25,7 @@ import mujoco
 import numpy as np
 
 from optigrasp.collision import IDENTITY, coal_transform, signed_distance, signed_distance_value
+from optigrasp.errors import InvalidConfig
 from optigrasp.rotations import matrix_to_quat, quat_to_matrix, rotvec_to_matrix
 from optigrasp.solvers.squeeze import tangents
 
@@ -114,7 +115,12 @@ def self_collision_pairs(hand) -> list[tuple[int, int]]:
 class Linearizer:
     """Computes the parameter vector of a RefineProblem at a grasp, for one object."""
 
-    def __init__(self, problem, obj):
+    def __init__(self, problem, obj, share: "Linearizer | None" = None):
+        """``share``: a linearizer of another problem of the same hand on the same object, whose
+        geometry memo (kinematics and surface queries, see :meth:`_at`) this one shares: a
+        repair starts where the main solve's exact check left its grasp."""
+        if share is not None and (share.hand is not problem.hand or share.obj is not obj):
+            raise InvalidConfig("a linearizer shares its geometry only with one of the same hand and object")
         self.problem, self.obj = problem, obj
         hand = problem.hand
         self.hand = hand
@@ -130,7 +136,7 @@ class Linearizer:
         lo = np.array([g.key_points.min(axis=0) - g.radius for g in hand.geoms]).reshape(-1, 3)
         hi = np.array([g.key_points.max(axis=0) + g.radius for g in hand.geoms]).reshape(-1, 3)
         self._box_centre, self._box_half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-        self._memo: dict = {}  # the last grasps' kinematics and surface query (see _at)
+        self._memo: dict = share._memo if share is not None else {}  # the last grasps' kinematics and surface query (see _at)
         self._slots: dict = {}  # body -> its penetration slot indices
         for c, b in enumerate(problem.pen_slot_body):
             self._slots.setdefault(int(b), []).append(c)

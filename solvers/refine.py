@@ -147,7 +147,7 @@ class Refiner:
         if self._repair is None:
             cfg = dataclasses.replace(self.config, lambda_wrench=self.config.repair_lambda_wrench, lambda_opposition=0.0)
             problem = _problem(self.hand, cfg)
-            self._repair = (problem, Linearizer(problem, self.obj))
+            self._repair = (problem, Linearizer(problem, self.obj, share=self.linearizer))
         return self._repair
 
     def _solve(self, pr, lin, prior: GraspState, start: GraspState, start_check, max_outer: int | None = None,

@@ -15,7 +15,7 @@ from optigrasp.geometry import ObjectGeometry
 from optigrasp.hands import load_hand
 from optigrasp.rotations import rotvec_to_matrix, matrix_to_quat
 from optigrasp.solvers.config import RefineConfig
-from optigrasp.solvers.linearize import GraspState, state_from_grasp
+from optigrasp.solvers.linearize import GraspState, Linearizer, state_from_grasp
 from optigrasp.solvers.problem import RefineProblem
 from optigrasp.solvers.refine import Refiner, refine
 
@@ -249,6 +249,23 @@ def test_a_repair_never_pushes_fingers_into_one_another(allegro_problem, box):
     res = ref.refine_one(t, q, th)
     assert res["after"].self_penetration <= cfg.self_epsilon_m
     assert res["status"] == "ok"
+
+
+def test_the_repair_linearizes_from_the_main_solves_geometry(allegro_problem, box):
+    """The repair starts where the main solve's exact check left the grasp: its linearizer reads
+    that grasp's kinematics and surface query from the main linearizer's memo and gives the
+    parameters a linearizer of its own gives; it shares only with one of the same hand and object."""
+    hand = allegro_problem.hand
+    ref = Refiner(hand, box, problem=allegro_problem)
+    problem, shared = ref._repair_problem()
+    state = state_from_grasp(*palm_facing(hand, 0.03, 0.003))
+    ref.linearizer.exact_check(state.wrist_pos, state.wrist_quat, state.theta)
+    assert shared._memo is ref.linearizer._memo
+    p = shared.parameters(state, state)
+    np.testing.assert_array_equal(p, Linearizer(problem, box).parameters(state, state))
+    other = ObjectGeometry.from_mesh(trimesh.creation.box([0.05, 0.05, 0.05]), name="box5")
+    with pytest.raises(InvalidConfig, match="same hand and object"):
+        Linearizer(problem, other, share=ref.linearizer)
 
 
 def test_feasible_grasp_in_contact_stays_close(allegro_problem):
