@@ -1,7 +1,7 @@
 """Refinement benchmark: speed and quality of the NLP refinement on perturbed grasps.
 
     python benchmarks/bench_refine.py [--max-grasps K] [--rows default,seed,delta,wrench] [--row NAME=JSON] [--no-jit]
-                                      [--perturbation-seed S[,S...]] [--judge-workers N] [--json]
+                                      [--perturbation-seed S[,S...]] [--judge-workers N] [--json] [--per-grasp OUT.npz]
 
 Coarse grasps, two sets: (1) the grasps of assets/benchmarks/allegro_validation_grasps (made
 by ``optigrasp datagen`` on 30 validation objects, seed 1; they passed the seed test) and (2)
@@ -21,7 +21,8 @@ penetration ≤ 1 mm at grasp and pregrasp, and judged success (PROTOCOL.md §1,
 where the time goes (IPOPT's own work per iteration, the NLP function evaluations, the rest);
 the median in units of the run's IPOPT iteration (comparable between runs on a machine whose
 speed changes); for rows with the balanced squeeze, judged success of the grasps whose grip balances and of the others;
-the judge's failure modes per row.
+the judge's failure modes per row. ``--per-grasp`` also writes every grasp's record, for
+analyses of one's own (e.g. which grasps a configuration's extra solves pay off on).
 """
 
 import os
@@ -70,7 +71,14 @@ def main() -> int:
     parser.add_argument("--judge-workers", type=int, default=1,
                         help="processes for judging (the refinement itself, and its timing, stay on one core; the verdicts do not depend on it)")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--per-grasp", type=pathlib.Path, default=None, metavar="NPZ",
+                        help="also write every grasp's record to this .npz (no pickle), keyed SET.ROW.FIELD in the order of "
+                             "SET.object (the grasps' objects); fields: seconds, solver_seconds, function_seconds, outer, inner, "
+                             "ok (status ok), grip (grip residual), judged_success, failure (the judge's word, '' on success), "
+                             "judged_pen_ok, pen_before, pen_after, pen_pregrasp (m); the unrefined row: judged_success, failure, pen_after")
     args = parser.parse_args()
+    if args.per_grasp is not None and args.per_grasp.suffix != ".npz":
+        parser.error(f"--per-grasp writes an .npz file; got {str(args.per_grasp)!r}")
 
     from optigrasp import GraspSet, load_hand
     from optigrasp.dataset import GraspDataset
@@ -132,12 +140,14 @@ def main() -> int:
                 sets["dexgraspbench_cases"].append((case, lambda m=mesh: ObjectGeometry.from_mesh(args.judge_cases / m), g, perturbed_seeds(hand, g, rng)))
 
     summary = {"sets": {}}
+    per_grasp = {}  # with --per-grasp: SET.ROW.FIELD -> one value per grasp
     t_start = time.perf_counter()
     for set_name, items in sets.items():
         results = {name: {"seconds": [], "outer": [], "inner": [], "pen_before": [], "pen_after": [], "pen_pregrasp": [], "ok": [],
                           "judged_success": [], "judged_pen_ok": [], "grip": [], "failure": [],
                           "solver_seconds": [], "function_seconds": []} for name in ["unrefined", *rows_cfg]}
         original_success, judged_originals = [], set()
+        per_grasp[f"{set_name}.object"] = [name for name, _, _, seeds in items for _ in range(len(seeds))]
         for obj_name, make_obj, originals, seeds in items:
             obj = make_obj()
             if args.judge_workers > 1:
@@ -172,6 +182,7 @@ def main() -> int:
                 row["failure"].extend(jr.failure.tolist())
                 row["grip"].extend(res.grip_residual.tolist())
                 row["judged_pen_ok"].extend(((jr.penetration_depth_mm <= 1.0) & (pre_pen <= 1e-3)).tolist())
+        per_grasp.update({f"{set_name}.{name}.{field}": values for name, row in results.items() for field, values in row.items() if values})
         out_set = {"grasps": sum(len(it[2]) for it in items), "objects": len({it[0] for it in items}), "original_judged_success": float(np.mean(original_success)), "rows": {}}
         for name, row in results.items():
             out = {"judged_success": float(np.mean(row["judged_success"])),
@@ -210,6 +221,10 @@ def main() -> int:
     summary["compiled"] = compiled
     summary["wall_seconds"] = time.perf_counter() - t_start
     summary["provenance"] = provenance()
+    if args.per_grasp is not None:
+        from optigrasp.grasps import atomic_write_npz
+
+        atomic_write_npz(args.per_grasp, {key: np.asarray(values) for key, values in per_grasp.items()})
     if args.json:
         print(json.dumps(summary))
         return 0
