@@ -71,7 +71,7 @@ def main() -> int:
     parser.add_argument("--judge-workers", type=int, default=1,
                         help="processes for judging (the refinement itself, and its timing, stay on one core; the verdicts do not depend on it)")
     parser.add_argument("--json", action="store_true")
-    parser.add_argument("--per-grasp", type=pathlib.Path, default=None, metavar="NPZ",
+    parser.add_argument("--per-grasp", type=pathlib.Path, default=None, metavar="OUT.npz",
                         help="also write every grasp's record to this .npz (no pickle), keyed SET.ROW.FIELD in the order of "
                              "SET.object (the grasps' objects); fields: seconds, solver_seconds, function_seconds, outer, inner, "
                              "ok (status ok), grip (grip residual), judged_success, failure (the judge's word, '' on success), "
