@@ -443,9 +443,13 @@ class Judge:
         return _result(rows, self.config)
 
 
-def _check(hand, grasps: GraspSet) -> None:
+def _check(hand, grasps: GraspSet, workers: int = 1) -> None:
+    """That ``grasps`` are of ``hand`` (name and joint order) and ``workers`` a process count."""
     if grasps.hand != hand.name or tuple(grasps.joint_names) != tuple(hand.joint_names):
-        raise InvalidGrasp(f"grasps are for hand {grasps.hand!r} with joints {list(grasps.joint_names)[:3]}...; the judge's hand is {hand.name!r}")
+        raise InvalidGrasp(f"grasps are for hand {grasps.hand!r} with joints {list(grasps.joint_names)[:3]}...; "
+                           f"the hand given is {hand.name!r} with joints {list(hand.joint_names)[:3]}...")
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise InvalidConfig(f"workers must be a whole number of processes, at least 1; got {workers!r}")
 
 
 def _result(rows: list[dict], config: JudgeConfig, meta: dict | None = None) -> JudgeResult:
@@ -485,7 +489,7 @@ def judge(hand, obj, grasps: GraspSet, config: JudgeConfig | None = None, worker
     from a fresh reset, so results do not depend on the number of workers.
     """
     config = config or JudgeConfig()
-    _check(hand, grasps)
+    _check(hand, grasps, workers)
     meta = {"provenance": provenance(), "hand": hand.name, "object": obj.name}
     k = len(grasps)
     if workers <= 1 or k <= 1:

@@ -470,9 +470,9 @@ def refine(hand, obj, grasps: GraspSet, config: RefineConfig | None = None, work
     depends only on that grasp, so the result does not depend on the number of workers.
     """
     config = config or RefineConfig.for_hand(hand)
-    from optigrasp.evaluation.judge import _check  # same hand/joint check as the judge
+    from optigrasp.evaluation.judge import _check  # the judge's checks of the grasps' hand and of workers
 
-    _check(hand, grasps)
+    _check(hand, grasps, workers)
     if workers <= 1 or len(grasps) <= 1:
         return Refiner(hand, obj, config)(grasps, progress=progress)
     k = len(grasps)

@@ -12,7 +12,7 @@ import pytest
 import trimesh
 
 from optigrasp import GraspSet
-from optigrasp.errors import InvalidConfig
+from optigrasp.errors import InvalidConfig, InvalidGrasp
 from optigrasp.evaluation.export import dexgraspbench_records, export_dexgraspbench
 from optigrasp.evaluation.judge import Judge, JudgeConfig, judge
 from optigrasp.evaluation.metrics import coverage_rate, diversity, epsilon_q1, penetration_volume
@@ -158,6 +158,19 @@ def test_bad_config():
         JudgeConfig(setting="table")
     with pytest.raises(InvalidConfig):
         JudgeConfig(object_mass_kg=0)
+
+
+def test_judging_needs_the_grasps_hand_and_a_whole_number_of_workers(sphere_case):
+    from optigrasp.hands import load_hand
+
+    hand, obj, grasps = sphere_case
+    leap = load_hand("leap")
+    other = GraspSet.from_grasps(leap, grasps.wrist_pos[:1], grasps.wrist_quat[:1], leap.clip_joints(leap.open_posture)[None])
+    with pytest.raises(InvalidGrasp, match="'leap'.*'allegro'"):
+        judge(hand, obj, other)
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(InvalidConfig, match="workers"):
+            judge(hand, obj, grasps, workers=bad)
 
 
 def test_export_to_dexgraspbench(sphere_case, tmp_path):

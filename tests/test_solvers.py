@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 from optigrasp import GraspSet
-from optigrasp.errors import InvalidConfig
+from optigrasp.errors import InvalidConfig, InvalidGrasp
 from optigrasp.geometry import ObjectGeometry
 from optigrasp.hands import load_hand
 from optigrasp.rotations import rotvec_to_matrix, matrix_to_quat
@@ -266,6 +266,17 @@ def test_the_repair_linearizes_from_the_main_solves_geometry(allegro_problem, bo
     other = ObjectGeometry.from_mesh(trimesh.creation.box([0.05, 0.05, 0.05]), name="box5")
     with pytest.raises(InvalidConfig, match="same hand and object"):
         Linearizer(problem, other, share=ref.linearizer)
+
+
+def test_refining_needs_the_grasps_hand_and_a_whole_number_of_workers(box):
+    allegro, leap = load_hand("allegro"), load_hand("leap")
+    other = GraspSet.from_grasps(leap, [[0.0, 0.0, 0.1]], [[1.0, 0.0, 0.0, 0.0]], leap.clip_joints(leap.open_posture)[None])
+    with pytest.raises(InvalidGrasp, match="'leap'.*'allegro'"):
+        refine(allegro, box, other)
+    own = GraspSet.from_grasps(allegro, [[0.0, 0.0, 0.1]], [[1.0, 0.0, 0.0, 0.0]], allegro.clip_joints(allegro.open_posture)[None])
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(InvalidConfig, match="workers"):
+            refine(allegro, box, own, workers=bad)
 
 
 def test_feasible_grasp_in_contact_stays_close(allegro_problem):
