@@ -376,6 +376,44 @@ def test_same_input_same_output(allegro_problem, box):
     assert np.all(a.solver_seconds < a.seconds)
 
 
+def test_the_refinement_and_its_judge_run_without_torch(tmp_path):
+    """The NLP never needs torch: with torch unimportable, a grasp is refined and judged."""
+    import os
+    import subprocess
+    import sys
+
+    script = """
+import sys
+
+class NoTorch:  # any import of torch raises ModuleNotFoundError
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch" or name.startswith("torch."):
+            raise ModuleNotFoundError(f"No module named {name!r}")
+
+sys.meta_path.insert(0, NoTorch())
+import numpy as np, trimesh
+from optigrasp import GraspSet, load_hand
+from optigrasp.evaluation.judge import judge
+from optigrasp.geometry import ObjectGeometry
+from optigrasp.rotations import matrix_to_quat, rotvec_to_matrix
+from optigrasp.solvers.refine import refine
+from optigrasp.solvers.config import RefineConfig
+hand = load_hand("allegro")
+box = ObjectGeometry.from_mesh(trimesh.creation.box([0.06, 0.06, 0.06]), name="box6")
+q = matrix_to_quat(rotvec_to_matrix(np.array([0.0, -np.pi / 2, 0.0])))
+th = hand.clip_joints(hand.open_posture + 0.4 * hand.closing)
+g = GraspSet.from_grasps(hand, np.array([0.13, 0.0, 0.0]), q, th)
+res = refine(hand, box, g, RefineConfig(jit=False, max_outer=1, max_outer_recovery=1, repair_residual=0.0))
+verdict = judge(hand, box, res.grasps)
+print(res.status[0], bool(verdict.success[0]) in (True, False), "torch" in sys.modules)
+"""
+    env = {**os.environ, "MUJOCO_GL": "egl", "OPTIGRASP_CACHE_DIR": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    status, judged, torch_loaded = out.stdout.split()
+    assert status in ("ok", "penetration", "solver_failed") and judged == "True" and torch_loaded == "False"
+
+
 def test_min_distance_and_exact_penetration_are_the_brute_force_minimum(allegro_problem, box):
     """The pruned searches give the minimum over every (geom, piece) pair."""
     from optigrasp.collision import IDENTITY, signed_distance
