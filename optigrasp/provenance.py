@@ -36,6 +36,19 @@ def _commit() -> str | None:
     return out.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
+@functools.lru_cache(maxsize=1)
+def _cpu_model() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo), else what ``platform`` knows. Worth recording:
+    numerical libraries choose their kernels by CPU at run time, and their rounding differs."""
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def provenance(config: dict | None = None) -> dict:
     """A JSON-serializable record: versions, commit, machine, and ``config`` if given."""
     record = {
@@ -44,6 +57,7 @@ def provenance(config: dict | None = None) -> dict:
         "machine": {
             "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),
+            "cpu": _cpu_model(),
             "cpus": os.cpu_count(),
             "python": platform.python_version(),
         },

@@ -1,4 +1,4 @@
-"""The repository keeps its promises: CI runs the README's test command."""
+"""The repository keeps its promises: CI runs the README's test command, installs pin what they must, results say what produced them."""
 
 from __future__ import annotations
 
@@ -26,3 +26,16 @@ def test_torch_is_pinned_for_installs():
     for cmd in readme_commands():
         if "pip install" in cmd:
             assert "-c constraints.txt" in cmd
+
+
+def test_results_record_what_produced_them():
+    """provenance(): package versions, the commit and the machine, CPU model included (libraries
+    pick their numerical kernels by CPU, so a result's last digits depend on it), as JSON."""
+    import json
+
+    from optigrasp.provenance import provenance
+
+    record = json.loads(json.dumps(provenance({"seed": 3})))
+    assert record["versions"]["casadi"] and record["versions"]["numpy"] and record["config"] == {"seed": 3}
+    machine = record["machine"]
+    assert isinstance(machine["cpu"], str) and machine["cpu"] and machine["cpus"] >= 1
