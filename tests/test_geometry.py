@@ -52,10 +52,22 @@ def test_pieces_of_a_torus_are_within_a_few_percent(rng):
     assert 1.0 <= union_ratio < 1.06
 
 
+def test_pieces_are_the_same_computed_or_read_from_the_cache(monkeypatch, tmp_path):
+    """A mesh's first geometry (pieces computed) equals the later ones (pieces read from the
+    cache, stored in float32) bit for bit: what is refined on it does not depend on the cache."""
+    monkeypatch.setenv("OPTIGRASP_CACHE_DIR", str(tmp_path))
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.031)
+    computed, loaded = ObjectGeometry.from_mesh(mesh), ObjectGeometry.from_mesh(mesh)
+    assert list((tmp_path / "convex").glob("*.npz"))  # the second was read from the cache
+    assert len(computed.pieces) == len(loaded.pieces) == 1
+    np.testing.assert_array_equal(computed.pieces[0].vertices, loaded.pieces[0].vertices)
+    np.testing.assert_array_equal(computed.pieces[0].equations, loaded.pieces[0].equations)
+
+
 def test_convex_mesh_is_one_piece():
     g = ObjectGeometry.from_mesh(trimesh.creation.box([0.04, 0.06, 0.1]))
     assert len(g.pieces) == 1
-    assert g.pieces_volume == pytest.approx(0.04 * 0.06 * 0.1, rel=1e-9)
+    assert g.pieces_volume == pytest.approx(0.04 * 0.06 * 0.1, rel=1e-6)  # vertices kept in float32
 
 
 @pytest.mark.parametrize(
