@@ -17,9 +17,12 @@ __all__ = ["RefineConfig", "HAND_DEFAULTS"]
 # stopping rule, an unscaled objective and two repair linearizations: judged success 48.8 %
 # against 42.9 % with the general defaults (45.4 % with repair_max_outer 2 alone), status ok
 # 98.8 % against 97.1 %, for 18 % more IPOPT iterations per grasp (76.7 against 64.9). A hand
-# not listed (Shadow: no benchmark dataset yet) takes the general defaults.
+# not listed (Shadow: no benchmark dataset yet) takes the general defaults. LEAP's first solves
+# also run to convergence (ipopt_first_max_iter 0): stopped after 8 iterations, judged success
+# fell to 42.1 % from 46.7 % (34 grasps gained, 45 lost) for a 13 % lower median time (the
+# same 240 seeds in one run, on a CPU where the other figures above read 46.7 %, not 48.8 %).
 HAND_DEFAULTS: dict[str, dict] = {
-    "leap": {"repair_max_outer": 2, "ipopt_acceptable_iter": 0, "ipopt_obj_scaling": 1.0},
+    "leap": {"repair_max_outer": 2, "ipopt_acceptable_iter": 0, "ipopt_obj_scaling": 1.0, "ipopt_first_max_iter": 0},
 }
 
 
@@ -61,7 +64,10 @@ class RefineConfig:
     iterates in a row are within the acceptable tolerance (and within ``ipopt_constr_viol_tol``
     of the constraints, as a solved one; 0 turns it off); ``ipopt_obj_scaling``: IPOPT's
     ``obj_scaling_factor`` (the objective is of order 10–100 at the start);
-    ``ipopt_warm_start``: start each
+    ``ipopt_first_max_iter`` (0: off): the iteration limit of the first solve of an outer loop
+    that has more linearizations to come (``max_outer`` > 1): its result only sets the next
+    linearization point, so IPOPT stops there early, and the outer loop does not stop on a small
+    step of such a solve. ``ipopt_warm_start``: start each
     solve after the first from the previous linearization's multipliers (IPOPT's
     ``warm_start_init_point``; off, IPOPT computes its own: 2 % fewer iterations per grasp
     on the benchmark, but 62.7 % judged success against 64.0 %, 528 seeds, measured with
@@ -169,6 +175,11 @@ class RefineConfig:
     ipopt_tol: float = 1.0e-3
     ipopt_constr_viol_tol: float = 1.0e-6
     ipopt_max_iter: int = 60
+    # 8 rather than 0 (off): on the Allegro benchmark (528 seeds, both in one run) a 10 % lower
+    # median time (151 against 168 ms, at 2.2 ms per IPOPT iteration; 41.8 against 46.4 IPOPT
+    # iterations per grasp), judged success 62.1 % against 62.7 % (33 grasps gained, 36 lost),
+    # cases 90.3 % both; 5: 12 % lower, but 61.4 % and cases 84.7 %
+    ipopt_first_max_iter: int = 8
     ipopt_mu_init: float = 0.01
     ipopt_mu_strategy: str = "adaptive"
     # stopping at the first acceptable iterate of an objective scaled by 0.1: 11.4 instead of
@@ -216,6 +227,8 @@ class RefineConfig:
             raise InvalidConfig(f"ipopt_warm_start must be True or False; got {self.ipopt_warm_start!r}")
         if not (isinstance(self.jit, bool) or self.jit == "auto"):
             raise InvalidConfig(f"jit must be True, False or 'auto'; got {self.jit!r}")
+        if int(self.ipopt_first_max_iter) < 0:
+            raise InvalidConfig("ipopt_first_max_iter must be >= 0 (0: the first solve runs to ipopt_max_iter)")
         if int(self.ipopt_acceptable_iter) < 0:
             raise InvalidConfig("ipopt_acceptable_iter must be >= 0 (0: no acceptable stop)")
         if self.ipopt_mu_strategy not in ("adaptive", "monotone"):

@@ -328,6 +328,10 @@ class RefineProblem:
             self.cold_solver = ca.nlpsol("refine", "ipopt", library, cold)
         # with ipopt_warm_start off no multipliers are handed on: one solver serves every solve
         self.solver = ca.nlpsol("refine", "ipopt", library if library is not None else nlp, warm) if cfg.ipopt_warm_start else self.cold_solver
+        # the first solve of an outer loop with more linearizations to come, stopped early
+        # (RefineConfig.ipopt_first_max_iter; None: it runs as any cold solve)
+        self.first_solver = (ca.nlpsol("refine", "ipopt", library if library is not None else nlp, {**cold, "ipopt.max_iter": int(cfg.ipopt_first_max_iter)})
+                             if cfg.ipopt_first_max_iter > 0 else None)
 
     # ------------------------------------------------------------------ helpers
 
@@ -371,16 +375,20 @@ class RefineProblem:
             lo[self.nx - self.n_friction :], hi[self.nx - self.n_friction :] = -fmax, fmax
         return lo, hi
 
-    def solve(self, x0, p, lbx, ubx, lam_x0=None, lam_g0=None) -> dict:
+    def solve(self, x0, p, lbx, ubx, lam_x0=None, lam_g0=None, first: bool = False) -> dict:
         """One IPOPT solve (x, bounds and multipliers in physical units); returns x, multipliers,
         objective, constraint values, IPOPT's stats and the wall time of the call (``seconds``;
-        of which ``function_seconds`` in the NLP's function evaluations)."""
+        of which ``function_seconds`` in the NLP's function evaluations).
+
+        ``first``: a first solve (no multipliers) whose result only sets the next linearization
+        point: with ``config.ipopt_first_max_iter`` set, IPOPT stops after that many iterations
+        (``capped`` in the result: it did, with ``Maximum_Iterations_Exceeded``)."""
         sc = self.x_scale
         # arguments as lists of floats: CasADi reads a numpy array element by element through
         # numpy scalars, about twice as slow (0.2 ms per solve, most of it the parameter vector)
         args = dict(x0=(np.asarray(x0) / sc).tolist(), p=_floats(p), lbx=(np.asarray(lbx) / sc).tolist(),
                     ubx=(np.asarray(ubx) / sc).tolist(), lbg=self._lbg_dm, ubg=self._ubg_dm)
-        solver = self.cold_solver
+        solver = self.first_solver if first and self.first_solver is not None and lam_x0 is None else self.cold_solver
         if lam_x0 is not None:
             args["lam_x0"], args["lam_g0"] = (np.asarray(lam_x0) * sc).tolist(), _floats(lam_g0)
             solver = self.solver
@@ -397,6 +405,7 @@ class RefineProblem:
             "return_status": stats.get("return_status", "unknown"),
             "success": bool(stats.get("success", False)),
             "iterations": int(stats.get("iter_count", 0)),
+            "capped": solver is self.first_solver and stats.get("return_status") == "Maximum_Iterations_Exceeded",
             "seconds": seconds,  # the whole IPOPT call, its function evaluations included
             "function_seconds": float(sum(v for k, v in stats.items() if k.startswith("t_wall_nlp_"))),
         }

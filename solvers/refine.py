@@ -168,7 +168,8 @@ class Refiner:
             p = lin.parameters(state, prior)
             lbx, ubx = pr.x_bounds(x)
             x_start = pr.feasible_slacks(np.clip(x, lbx, ubx), p)
-            sol = pr.solve(x_start, p, lbx, ubx, *((lam_x, lam_g) if cfg.ipopt_warm_start else ()))
+            # the first of several linearizations may stop early (config.ipopt_first_max_iter)
+            sol = pr.solve(x_start, p, lbx, ubx, *((lam_x, lam_g) if cfg.ipopt_warm_start else ()), first=outer == 1 and max_outer > 1)
             inner += sol["iterations"]
             solver_seconds += sol["seconds"]
             function_seconds += sol["function_seconds"]
@@ -180,9 +181,9 @@ class Refiner:
             u = pr.unpack_x(x)
             state = GraspState(prior.t0, prior.R0, u["dt"], u["dw"], hand.clip_joints(u["theta"]))
             after = None
-            if outer >= max_outer or step < cfg.step_tolerance:
+            if outer >= max_outer or (step < cfg.step_tolerance and not sol["capped"]):
                 # done, unless the exact check still finds the hand in the object or in itself
-                # and recovery is allowed
+                # and recovery is allowed (a solve stopped early is no sign of convergence)
                 after = lin.exact_check(state.wrist_pos, state.wrist_quat, state.theta)
             iterates.append([state, after])
             if after is not None and (outer >= max_recovery or self._free(after)):

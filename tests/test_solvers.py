@@ -167,6 +167,24 @@ def test_hand_5mm_inside_a_box_ends_within_epsilon(allegro_problem, box):
     assert res["status"] == "ok"
 
 
+def spy_on_solves(ref) -> list:
+    """Make ``ref`` solve through a spy of its problem; returns the list that collects each
+    solve's (positional arguments, result)."""
+    problem, solves = ref.problem, []
+
+    class Spy:
+        def __getattr__(self, name):
+            return getattr(problem, name)
+
+        def solve(self, *args, **kwargs):
+            out = problem.solve(*args, **kwargs)
+            solves.append((args, out))
+            return out
+
+    ref.problem = Spy()
+    return solves
+
+
 @pytest.mark.parametrize("warm", [False, True])
 def test_ipopt_warm_start_hands_on_the_multipliers(allegro_problem, box, warm):
     """``ipopt_warm_start=True`` (the default): every solve after the first starts from the
@@ -175,21 +193,33 @@ def test_ipopt_warm_start_hands_on_the_multipliers(allegro_problem, box, warm):
     cfg = dataclasses.replace(allegro_problem.config, ipopt_warm_start=warm, repair_residual=0.0)
     problem = allegro_problem if warm == allegro_problem.config.ipopt_warm_start else RefineProblem(hand, cfg)
     ref = Refiner(hand, box, cfg, problem=problem)
-    handed = []
-
-    class Spy:
-        def __getattr__(self, name):
-            return getattr(problem, name)
-
-        def solve(self, *args, **kwargs):
-            handed.append(len(args) > 4 and args[4] is not None)
-            return problem.solve(*args, **kwargs)
-
-    ref.problem = Spy()
+    solves = spy_on_solves(ref)
     res = ref.refine_one(*palm_facing(hand, 0.03, -0.005))
+    handed = [len(args) > 4 and args[4] is not None for args, _ in solves]
     assert len(handed) >= 2
     assert handed == [False] + [warm] * (len(handed) - 1)
     assert res["status"] == "ok" and res["after"].penetration <= cfg.epsilon_m
+
+
+@pytest.mark.parametrize("max_outer", [1, 2])
+def test_a_first_solve_can_stop_early_and_the_loop_goes_on(allegro_problem, box, max_outer):
+    """``ipopt_first_max_iter``: the first solve of a loop with more linearizations to come stops
+    after that many IPOPT iterations and never ends the loop; the grasp still ends free. With one
+    linearization (``max_outer`` 1) no solve is cut short."""
+    hand = allegro_problem.hand
+    cfg = dataclasses.replace(allegro_problem.config, ipopt_first_max_iter=3, max_outer=max_outer, repair_residual=0.0)
+    problem = RefineProblem(hand, cfg)
+    ref = Refiner(hand, box, cfg, problem=problem)
+    solves = spy_on_solves(ref)
+    res = ref.refine_one(*palm_facing(hand, 0.03, -0.005))
+    calls = [(out["iterations"], out["capped"], out["return_status"]) for _, out in solves]
+    assert res["status"] == "ok" and res["after"].penetration <= cfg.epsilon_m
+    if max_outer == 1:
+        assert not any(capped for _, capped, _ in calls) and calls[0][0] > 3
+    else:
+        assert calls[0] == (3, True, "Maximum_Iterations_Exceeded")
+        assert len(calls) >= 2 and not any(capped for _, capped, _ in calls[1:])
+        assert res["ipopt_status"] != "Maximum_Iterations_Exceeded"
 
 
 def crossed_fingers(hand):
@@ -638,6 +668,8 @@ def test_bad_config():
         RefineConfig(epsilon_m=0.0005, solver_margin_m=0.001)
     with pytest.raises(InvalidConfig, match="touch_links"):
         RefineConfig(touch_links="palm")
+    with pytest.raises(InvalidConfig, match="ipopt_first_max_iter"):
+        RefineConfig(ipopt_first_max_iter=-1)
     with pytest.raises(InvalidConfig, match="squeeze"):
         RefineConfig(squeeze="tight")
     with pytest.raises(InvalidConfig, match="squeeze_force_n"):
