@@ -151,6 +151,6 @@ def decompose(mesh: trimesh.Trimesh, config: CoacdConfig | None = None, write_to
         pieces = _coacd_guarded(np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=int), config)
     target = (write_to or dirs[-1]) / f"{key}.npz"
     _save(target, pieces)
-    # what a later lookup loads (float32 in the file): the same pieces, bit for bit, whether
-    # computed now or read from the cache, so that results do not depend on the cache's state
-    return [p.astype(np.float32).astype(np.float64) for p in pieces]
+    # read back: the same pieces, bit for bit, whether computed now or found by a later lookup
+    # (the file keeps float32), so that results do not depend on the cache's state
+    return _load(target)

@@ -1,4 +1,5 @@
-"""The repository keeps its promises: CI runs the README's test command, installs pin what they must, results say what produced them."""
+"""The repository keeps its promises: CI runs the README's test command, installs pin what they
+must, results say what produced them."""
 
 from __future__ import annotations
 

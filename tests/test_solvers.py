@@ -435,13 +435,13 @@ th = hand.clip_joints(hand.open_posture + 0.4 * hand.closing)
 g = GraspSet.from_grasps(hand, np.array([0.13, 0.0, 0.0]), q, th)
 res = refine(hand, box, g, RefineConfig(jit=False, max_outer=1, max_outer_recovery=1, repair_residual=0.0))
 verdict = judge(hand, box, res.grasps)
-print(res.status[0], bool(verdict.success[0]) in (True, False), "torch" in sys.modules)
+print(res.status[0], len(verdict.success), "torch" in sys.modules)
 """
     env = {**os.environ, "MUJOCO_GL": "egl", "OPTIGRASP_CACHE_DIR": str(tmp_path)}
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     status, judged, torch_loaded = out.stdout.split()
-    assert status in ("ok", "penetration", "solver_failed") and judged == "True" and torch_loaded == "False"
+    assert status in ("ok", "penetration", "solver_failed") and judged == "1" and torch_loaded == "False"
 
 
 def test_min_distance_and_exact_penetration_are_the_brute_force_minimum(allegro_problem, box):
