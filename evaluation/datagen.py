@@ -277,9 +277,14 @@ def run_datagen(
     progress: bool = False,
     command: str | None = None,
 ) -> dict:
-    """Generate (or continue) a dataset; returns the summary of the whole dataset folder."""
+    """Generate (or continue) a dataset; returns the summary of the whole dataset folder.
+
+    ``workers``: processes, at least 1 (1: objects run one after another in this process); with
+    ``backend="ray"`` the CPUs Ray may use."""
     from optigrasp.hands import load_hand
 
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise InvalidConfig(f"workers must be a whole number of processes, at least 1; got {workers!r}")
     config = config or DatagenConfig()
     out_dir = pathlib.Path(out_dir)
     hand = load_hand(hand_name)
@@ -325,7 +330,7 @@ def _map(jobs, workers: int, backend: str):
         except ImportError:
             raise InvalidConfig("--backend ray needs the ray extra: pip install 'optigrasp[ray]'") from None
         if not ray.is_initialized():
-            ray.init(num_cpus=workers if workers > 0 else None, include_dashboard=False)
+            ray.init(num_cpus=workers, include_dashboard=False)
         remote = ray.remote(_object_job)
         pending = [remote.remote(j) for j in jobs]
         while pending:

@@ -208,3 +208,12 @@ def test_unknown_backend_is_refused(tmp_path):
 
     with pytest.raises(InvalidConfig, match="local, ray"):
         run_datagen("allegro", OBJECTS[:1], tmp_path, per_object=1, seed=7, workers=1, backend="slurm", config=CFG)
+
+
+@pytest.mark.parametrize("bad", [0, -2, 1.5, True])
+def test_a_job_needs_a_whole_number_of_workers(tmp_path, bad):
+    from optigrasp.errors import InvalidConfig
+
+    with pytest.raises(InvalidConfig, match="workers"):
+        run_datagen("allegro", OBJECTS[:1], tmp_path / "out", per_object=1, seed=7, workers=bad, config=CFG)
+    assert not (tmp_path / "out").exists()  # refused before any work
