@@ -34,7 +34,7 @@ from optigrasp.grasps import GraspSet
 from optigrasp.provenance import provenance
 from optigrasp.rotations import matrix_to_quat, rotvec_to_matrix
 
-from optigrasp.evaluation.judge import Judge, JudgeConfig
+from optigrasp.evaluation.judge import Judge, JudgeConfig, check_workers
 
 __all__ = ["DatagenConfig", "GraspSampler", "run_datagen", "sample_grasps", "object_seed"]
 
@@ -283,8 +283,7 @@ def run_datagen(
     ``backend="ray"`` the CPUs Ray may use."""
     from optigrasp.hands import load_hand
 
-    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
-        raise InvalidConfig(f"workers must be a whole number of processes, at least 1; got {workers!r}")
+    check_workers(workers)
     config = config or DatagenConfig()
     out_dir = pathlib.Path(out_dir)
     hand = load_hand(hand_name)

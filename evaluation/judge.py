@@ -448,6 +448,11 @@ def _check(hand, grasps: GraspSet, workers: int = 1) -> None:
     if grasps.hand != hand.name or tuple(grasps.joint_names) != tuple(hand.joint_names):
         raise InvalidGrasp(f"grasps are for hand {grasps.hand!r} with joints {list(grasps.joint_names)[:3]}...; "
                            f"the hand given is {hand.name!r} with joints {list(hand.joint_names)[:3]}...")
+    check_workers(workers)
+
+
+def check_workers(workers) -> None:
+    """That ``workers`` is a process count: a whole number, at least 1 (InvalidConfig if not)."""
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise InvalidConfig(f"workers must be a whole number of processes, at least 1; got {workers!r}")
 
