@@ -388,7 +388,7 @@ class RefineProblem:
         # numpy scalars, about twice as slow (0.2 ms per solve, most of it the parameter vector)
         args = dict(x0=(np.asarray(x0) / sc).tolist(), p=_floats(p), lbx=(np.asarray(lbx) / sc).tolist(),
                     ubx=(np.asarray(ubx) / sc).tolist(), lbg=self._lbg_dm, ubg=self._ubg_dm)
-        solver = self.first_solver if first and self.first_solver is not None and lam_x0 is None else self.cold_solver
+        solver = self.first_solver if first and self.first_solver is not None else self.cold_solver
         if lam_x0 is not None:
             args["lam_x0"], args["lam_g0"] = (np.asarray(lam_x0) * sc).tolist(), _floats(lam_g0)
             solver = self.solver
