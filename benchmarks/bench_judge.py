@@ -3,7 +3,7 @@ metrics, and agreement with DexGraspBench's verdicts on the reference grasps.
 
     python benchmarks/bench_judge.py [--cases DIR] [--json]
 
-DIR defaults to ../shared/judge-cases beside the repository.
+DIR defaults to tests/data/judge-cases (DexGraspBench reference grasps shipped with the tests).
 """
 
 import os
@@ -21,7 +21,7 @@ import numpy as np
 
 def main() -> int:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--cases", type=pathlib.Path, default=pathlib.Path(__file__).resolve().parents[2] / "shared" / "judge-cases")
+    parser.add_argument("--cases", type=pathlib.Path, default=pathlib.Path(__file__).resolve().parents[1] / "tests" / "data" / "judge-cases")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 

@@ -5,7 +5,7 @@
 
 Coarse grasps, two sets: (1) the grasps of assets/benchmarks/allegro_validation_grasps (made
 by ``optigrasp datagen`` on 30 validation objects, seed 1; they passed the seed test) and (2)
-DexGraspBench's hand-built reference grasps (../shared/judge-cases, when present); each grasp
+DexGraspBench's hand-built reference grasps (tests/data/judge-cases); each grasp
 perturbed once (fixed seed) by a wrist translation N(0, 1.5 cm) per axis clipped to 3 cm, a
 wrist rotation N(0, 8°) per axis and joint noise N(0, 0.1 rad) — seeds within 3 cm of the
 object (``--perturbation-seed``, default 2026, fixes the draw; several seeds pool their
@@ -58,7 +58,7 @@ def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--dataset", type=pathlib.Path, default=ROOT / "assets" / "benchmarks" / "allegro_validation_grasps",
                         help="grasps to perturb (any hand's dataset, e.g. assets/datasets/leap: training objects)")
-    parser.add_argument("--judge-cases", type=pathlib.Path, default=ROOT.parent / "shared" / "judge-cases",
+    parser.add_argument("--judge-cases", type=pathlib.Path, default=ROOT / "tests" / "data" / "judge-cases",
                         help="also refine DexGraspBench's hand-built reference grasps (perturbed the same way), if present")
     parser.add_argument("--max-grasps", type=int, default=150)
     parser.add_argument("--perturbation-seed", default="2026",

@@ -9,6 +9,8 @@ import sys
 import numpy as np
 import pytest
 
+from tests.fixtures import JUDGE_CASES
+
 
 def run(*args, **kw):
     return subprocess.run([sys.executable, "-m", "optigrasp.cli", *args], capture_output=True, text=True, env={**os.environ, "MUJOCO_GL": "egl"}, **kw)
@@ -55,7 +57,7 @@ def test_refine_writes_the_refined_grasps(tmp_path):
 
     from optigrasp import GraspSet
 
-    cases = pathlib.Path(__file__).resolve().parents[2] / "shared" / "judge-cases"
+    cases = JUDGE_CASES
     g = GraspSet.load(cases / "allegro_cyl.npz").subset(slice(0, 2))
     src = g.save(tmp_path / "coarse.npz")
     shutil.copy(cases / "cyl6x12.obj", tmp_path / "cyl.obj")

@@ -12,13 +12,14 @@ import pytest
 import trimesh
 
 from optigrasp import GraspSet
+from tests.fixtures import JUDGE_CASES
 from optigrasp.errors import InvalidConfig, InvalidGrasp
 from optigrasp.evaluation.export import dexgraspbench_records, export_dexgraspbench
 from optigrasp.evaluation.judge import Judge, JudgeConfig, judge
 from optigrasp.evaluation.metrics import coverage_rate, diversity, epsilon_q1, penetration_volume
 from optigrasp.geometry import ObjectGeometry
 
-CASES = pathlib.Path(__file__).resolve().parents[2] / "shared" / "judge-cases"
+CASES = JUDGE_CASES
 
 
 @pytest.fixture(scope="module")

@@ -10,6 +10,7 @@ import pytest
 import trimesh
 
 from optigrasp import GraspSet
+from tests.fixtures import JUDGE_CASES
 from optigrasp.errors import InvalidConfig, InvalidGrasp
 from optigrasp.geometry import ObjectGeometry
 from optigrasp.hands import load_hand
@@ -313,7 +314,7 @@ def test_feasible_grasp_in_contact_stays_close(allegro_problem):
     """A wrap of a cylinder (DexGraspBench accepts it) that is free of penetration and in contact."""
     import pathlib
 
-    cases = pathlib.Path(__file__).resolve().parents[2] / "shared" / "judge-cases"
+    cases = JUDGE_CASES
     g = GraspSet.load(cases / "allegro_cyl.npz")
     obj = ObjectGeometry.from_mesh(cases / "cyl6x12.obj")
     hand = allegro_problem.hand
