@@ -135,7 +135,8 @@ class JudgeResult:
     """Per-grasp verdicts and metrics (arrays of length K), the config and provenance.
 
     ``failure`` is ``""`` for a success, else ``initial_penetration``, ``dropped`` (fc: the
-    object moved or turned beyond the thresholds) or ``slipped`` (seed). ``penetration_volume_cm3``
+    object moved or turned beyond the thresholds), ``slipped`` (seed) or ``unstable`` (the
+    simulation diverged). ``penetration_volume_cm3``
     is (K, len(voxel_pitches_m)).
     """
 
@@ -230,10 +231,32 @@ def _delta(pose_a: np.ndarray, pose_b: np.ndarray) -> tuple[float, float]:
     return dt, float(np.degrees(2 * np.arccos(min(1.0, w))))
 
 
+class _Unstable(Exception):
+    """The simulation diverged (MuJoCo reset it for bad accelerations, or its state is not finite)."""
+
+
+def _log_mujoco_warning(message: str) -> None:
+    log.debug("MuJoCo: %s", message)
+
+
+def quiet_mujoco_warnings() -> None:
+    """Send MuJoCo's warnings to ``logging`` instead of stdout and ``MUJOCO_LOG.TXT`` in the working folder.
+
+    MuJoCo's warning handler is process-wide: a handler the user installed is kept.
+    """
+    if mujoco.get_mju_user_warning() is None:
+        mujoco.set_mju_user_warning(_log_mujoco_warning)
+
+
 class Judge:
-    """The judge of one hand and one object; build it once, call it on many grasp sets."""
+    """The judge of one hand and one object; build it once, call it on many grasp sets.
+
+    A grasp whose simulation diverges (MuJoCo flags bad accelerations and resets the state, or
+    the state stops being finite) fails with the reason ``unstable``.
+    """
 
     def __init__(self, hand, obj, config: JudgeConfig | None = None):
+        quiet_mujoco_warnings()
         self.hand, self.obj = hand, obj
         self.config = config or JudgeConfig()
         self.scene = GraspScene(hand, obj, self.config, gravity=False)
@@ -257,6 +280,11 @@ class Judge:
             for _ in range(cfg.physics_steps_per_interp):
                 mujoco.mj_step(s.model, s.data)
 
+    def _check_stable(self) -> None:
+        d = self.scene.data
+        if d.warning[int(mujoco.mjtWarning.mjWARN_BADQACC)].number > 0 or not np.isfinite(d.qpos).all():
+            raise _Unstable
+
     def _set_gravity(self, on: bool) -> None:
         opt = self.scene.model.opt
         if on:
@@ -274,6 +302,7 @@ class Judge:
         c_pre, c_grasp, c_squeeze = (h.joints_to_ctrl(x) for x in (grasps.pregrasp_joints[i], grasps.joints[i], grasps.squeeze_joints[i]))
         self._interp(pre, grasp, c_pre, c_grasp)
         self._interp(grasp, grasp, c_grasp, c_squeeze)
+        self._check_stable()
 
     def _initial_penetration(self, grasps: GraspSet, i: int) -> bool:
         s = self.scene
@@ -295,6 +324,7 @@ class Judge:
             for _ in range(cfg.hold_chunks):
                 for _ in range(cfg.physics_steps_per_chunk):
                     mujoco.mj_step(s.model, s.data)
+                self._check_stable()
                 dt, da = _delta(initial, s.object_pose())
                 ok = dt < cfg.max_translation_m and da < cfg.max_rotation_deg
                 if not ok:
@@ -330,8 +360,10 @@ class Judge:
                 if motion is not None:
                     motion(k)
                 mujoco.mj_step(s.model, s.data)
-                if (k + 1) % 25 == 0 and not holding()[0]:
-                    return False
+                if (k + 1) % 25 == 0:
+                    self._check_stable()
+                    if not holding()[0]:
+                        return False
             return True
 
         self._set_gravity(True)
@@ -416,7 +448,12 @@ class Judge:
         """The verdict of grasp ``i`` alone: initial penetration check, then the setting's test."""
         if self._initial_penetration(grasps, i):
             return {"success": False, "failure": "initial_penetration", "object_translation_m": np.nan, "object_rotation_deg": np.nan}
-        ok, dt, da = (self._fc_test if self.config.setting == "fc" else self._seed_test)(grasps, i)
+        try:
+            ok, dt, da = (self._fc_test if self.config.setting == "fc" else self._seed_test)(grasps, i)
+        except _Unstable:
+            return {"success": False, "failure": "unstable", "object_translation_m": np.nan, "object_rotation_deg": np.nan}
+        finally:
+            self.scene.data.xfrc_applied[:] = 0.0
         failure = "" if ok else ("dropped" if self.config.setting == "fc" else "slipped")
         return {"success": ok, "failure": failure, "object_translation_m": dt, "object_rotation_deg": da}
 

@@ -74,6 +74,24 @@ def test_hand_sunk_into_the_object_fails_the_penetration_check(sphere_case, sphe
     assert r.penetration_depth_mm[0] > 10 and r.penetration_volume_cm3[0, 0] > 1.0
 
 
+def test_a_diverging_simulation_fails_as_unstable_and_writes_no_log(tmp_path, monkeypatch):
+    """Grasps 1000× farther out than their pregrasp: MuJoCo resets the diverged state, the grasp fails."""
+    from optigrasp.hands import load_hand
+    from optigrasp.objects import load_object
+
+    g = GraspSet.load(CASES / "calibration" / "mug_v00.npz").subset(slice(0, 6))
+    wild = GraspSet(
+        hand=g.hand, joint_names=g.joint_names, wrist_pos=g.wrist_pos * 1000, wrist_quat=g.wrist_quat, joints=g.joints,
+        pregrasp_wrist_pos=g.pregrasp_wrist_pos, pregrasp_wrist_quat=g.pregrasp_wrist_quat,
+        pregrasp_joints=g.pregrasp_joints, squeeze_joints=g.squeeze_joints, score=g.score, status=g.status,
+    )
+    monkeypatch.chdir(tmp_path)
+    r = Judge(load_hand("allegro"), load_object("mug_v00"))(wild)
+    assert not r.success.any()
+    assert "unstable" in set(r.failure.tolist()) <= {"unstable", "dropped"}
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("case,mesh", [("allegro_sphere", "sphere6cm.obj"), ("allegro_cyl", "cyl6x12.obj")])
 def test_agrees_with_dexgraspbench(case, mesh):
