@@ -15,7 +15,9 @@ Status of a refined grasp:
 check found the hand deeper than ``epsilon_m`` in the object or than ``self_epsilon_m`` in
 itself;
 ``solver_failed`` — IPOPT's last solve failed (its return status is kept in ``ipopt_status``)
-and the exact check did not pass.
+and the exact check did not pass; ``no_contact`` — solved and free, but no finger reaches the object
+when the fingers close (the squeeze's contact search): the hand holds nothing, whatever its
+palm touches. So ``ok`` means solved, within ``epsilon_m`` and in contact.
 """
 
 from __future__ import annotations
@@ -38,7 +40,8 @@ from optigrasp.solvers.squeeze import balanced_squeeze
 
 __all__ = ["RefineResult", "Refiner", "refine", "STATUSES", "IPOPT_OK"]
 
-STATUSES = ("ok", "penetration", "solver_failed")
+STATUSES = ("ok", "penetration", "solver_failed", "no_contact")
+MIN_TOUCHING_FINGERS = 1  # with no finger reaching the object the hand holds nothing
 IPOPT_OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Search_Direction_Becomes_Too_Small")
 _SQUEEZE_ANGLE_TOL = 0.5e-3  # rad: the squeeze search stops on a bracket this narrow
 _EFFORT = ("outer_iterations", "inner_iterations", "solver_seconds", "function_seconds")  # summed over a grasp's solves
@@ -216,7 +219,9 @@ class Refiner:
             status = "ok"
         else:
             status = "solver_failed"
-        squeeze, forces, contact = self._squeeze(t, q, th)
+        squeeze, forces, contact, touching = self._squeeze(t, q, th)
+        if status == "ok" and touching < MIN_TOUCHING_FINGERS:
+            status = "no_contact"
         return {
             **solved, "wrist_pos": t, "wrist_quat": q, "joints": th,
             "squeeze_joints": squeeze, "contact_joints": contact, "balanced": forces is not None,
@@ -251,7 +256,8 @@ class Refiner:
         return self._squeeze(t, q, th)[:2]
 
     def _squeeze(self, t, q, th):
-        """(squeeze joints, GraspForces or None, contact joints) of the grasp (``config.squeeze``).
+        """(squeeze joints, GraspForces or None, contact joints, how many fingers touch) of the
+        grasp (``config.squeeze``).
 
         Every finger first closes until it touches (searched up to ``squeeze_search_rad``).
         ``"balanced"``: then the joints are offset by τ / k_p, τ the torques of grip forces that
@@ -264,15 +270,17 @@ class Refiner:
         closing = hand.closing
         contact = np.array(th, dtype=float)
         delta = np.array(th, dtype=float)
+        touching = 0
         for idx, a, touches in self.closures_to_contact(t, q, th):
+            touching += bool(touches)
             delta[idx] = np.asarray(th)[idx] + (a + hand.squeeze_delta) * closing[idx]
             if touches:
                 contact[idx] = np.asarray(th)[idx] + a * closing[idx]
         if cfg.squeeze == "balanced":
             out, forces = balanced_squeeze(hand, self.obj, t, q, hand.clip_joints(contact), self.linearizer.reach, cfg, self.linearizer.center)
             if out is not None:
-                return out, forces, hand.clip_joints(contact)
-        return hand.clip_joints(delta), None, hand.clip_joints(contact)
+                return out, forces, hand.clip_joints(contact), touching
+        return hand.clip_joints(delta), None, hand.clip_joints(contact), touching
 
     def closures_to_contact(self, t, q, th) -> list[tuple[list[int], float, bool]]:
         """Per finger with closing joints: (those joints, the closing angle at which the finger

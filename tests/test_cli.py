@@ -65,7 +65,7 @@ def test_refine_writes_the_refined_grasps(tmp_path):
     assert r.returncode == 0, r.stderr
     out = GraspSet.load(tmp_path / "coarse.refined.npz")
     assert len(out) == 2 and out.hand == "allegro"
-    assert set(out.status.tolist()) <= {"ok", "penetration", "solver_failed"}
+    assert set(out.status.tolist()) <= {"ok", "penetration", "solver_failed", "no_contact"}
     assert out.meta["refinement"]["config"]["max_outer"] == 3
     assert out.pregrasp_joints.shape == out.squeeze_joints.shape == (2, 16)
     assert "refined grasps:" in r.stdout

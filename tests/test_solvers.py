@@ -31,6 +31,11 @@ def allegro_problem():
     return RefineProblem(load_hand("allegro"))
 
 
+# Solved and free of penetration; the box grasps of palm_facing rest the palm on a face and
+# their fingers reach nothing when closing, so their status is no_contact rather than ok.
+SOLVED_FREE = ("ok", "no_contact")
+
+
 def palm_facing(hand, obj_half: float, gap: float, joints=None):
     """Wrist pose with the palm facing the box face x = +obj_half from ``gap`` m (negative: inside)."""
     q = matrix_to_quat(rotvec_to_matrix(np.array([0.0, -np.pi / 2, 0.0])))  # palm normal (+z) → −x
@@ -165,7 +170,8 @@ def test_hand_5mm_inside_a_box_ends_within_epsilon(allegro_problem, box):
     res = Refiner(hand, box, problem=allegro_problem).refine_one(t, q, th)
     assert res["before"].penetration > 0.004
     assert res["after"].penetration <= allegro_problem.config.epsilon_m
-    assert res["status"] == "ok"
+    # the palm rests on the face, but no finger reaches the box when closing: nothing is held
+    assert res["status"] == "no_contact"
 
 
 def spy_on_solves(ref) -> list:
@@ -199,7 +205,7 @@ def test_ipopt_warm_start_hands_on_the_multipliers(allegro_problem, box, warm):
     handed = [len(args) > 4 and args[4] is not None for args, _ in solves]
     assert len(handed) >= 2
     assert handed == [False] + [warm] * (len(handed) - 1)
-    assert res["status"] == "ok" and res["after"].penetration <= cfg.epsilon_m
+    assert res["status"] in SOLVED_FREE and res["after"].penetration <= cfg.epsilon_m
 
 
 @pytest.mark.parametrize("max_outer", [1, 2])
@@ -214,7 +220,7 @@ def test_a_first_solve_can_stop_early_and_the_loop_goes_on(allegro_problem, box,
     solves = spy_on_solves(ref)
     res = ref.refine_one(*palm_facing(hand, 0.03, -0.005))
     calls = [(out["iterations"], out["capped"], out["return_status"]) for _, out in solves]
-    assert res["status"] == "ok" and res["after"].penetration <= cfg.epsilon_m
+    assert res["status"] in SOLVED_FREE and res["after"].penetration <= cfg.epsilon_m
     if max_outer == 1:
         assert not any(capped for _, capped, _ in calls) and calls[0][0] > 3
     else:
@@ -239,7 +245,7 @@ def test_fingers_inside_one_another_end_apart(allegro_problem, box):
     assert res["before"].self_penetration > 0.005
     assert res["after"].self_penetration <= cfg.self_epsilon_m
     assert res["after"].penetration <= cfg.epsilon_m
-    assert res["status"] == "ok"
+    assert res["status"] in SOLVED_FREE
 
 
 def test_a_repair_never_pushes_fingers_into_one_another(allegro_problem, box):
@@ -249,24 +255,29 @@ def test_a_repair_never_pushes_fingers_into_one_another(allegro_problem, box):
     from optigrasp.solvers.linearize import Linearizer
 
     hand = allegro_problem.hand
+    g = GraspSet.load(JUDGE_CASES / "allegro_cyl.npz")  # a wrap in contact: its status is ok, so it is repaired
+    cyl = ObjectGeometry.from_mesh(JUDGE_CASES / "cyl6x12.obj")
     cfg = dataclasses.replace(allegro_problem.config, repair_residual=1e-12)  # every grasp is repaired
-    ref = Refiner(hand, box, cfg, problem=allegro_problem)
+    ref = Refiner(hand, cyl, cfg, problem=allegro_problem)
     problem, _ = ref._repair_problem()
     crossed = crossed_fingers(hand)[2]
     abduction = [hand.joint_names.index("ffj0"), hand.joint_names.index("mfj0")]
+
+    repair_solves = []
 
     class Crossing:  # the repair problem, but every solve ends with the two fingers crossed
         def __getattr__(self, name):
             return getattr(problem, name)
 
         def solve(self, *args, **kwargs):
+            repair_solves.append(1)
             out = problem.solve(*args, **kwargs)
             out["x"] = out["x"].copy()
             out["x"][6 + np.array(abduction)] = crossed[abduction]
             return out
 
     spy = Crossing()
-    ref._repair = (spy, Linearizer(spy, box))
+    ref._repair = (spy, Linearizer(spy, cyl))
     finish = ref._finish
 
     def flattering_finish(solved, before):  # a crossed grasp's grip is reported perfectly balanced
@@ -276,8 +287,8 @@ def test_a_repair_never_pushes_fingers_into_one_another(allegro_problem, box):
         return out
 
     ref._finish = flattering_finish
-    t, q, th = palm_facing(hand, 0.03, 0.003)
-    res = ref.refine_one(t, q, th)
+    res = ref.refine_one(g.wrist_pos[2], g.wrist_quat[2], g.joints[2])
+    assert repair_solves  # the repair ran
     assert res["after"].self_penetration <= cfg.self_epsilon_m
     assert res["status"] == "ok"
 
@@ -386,7 +397,7 @@ def test_a_free_start_never_ends_penetrating(allegro_problem, box):
     res = ref.refine_one(t, q, th)
     assert res["outer_iterations"] == allegro_problem.config.max_outer_recovery  # it kept trying
     assert res["after"].penetration <= allegro_problem.config.epsilon_m
-    assert res["status"] == "ok"
+    assert res["status"] in SOLVED_FREE
     np.testing.assert_allclose(res["wrist_pos"], t, atol=1e-12)  # the prior, the only free iterate
 
 
@@ -442,7 +453,7 @@ print(res.status[0], len(verdict.success), "torch" in sys.modules)
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     status, judged, torch_loaded = out.stdout.split()
-    assert status in ("ok", "penetration", "solver_failed") and judged == "1" and torch_loaded == "False"
+    assert status in ("ok", "penetration", "solver_failed", "no_contact") and judged == "1" and torch_loaded == "False"
 
 
 def test_min_distance_and_exact_penetration_are_the_brute_force_minimum(allegro_problem, box):
@@ -749,3 +760,14 @@ def json_roundtrip(d):
     import json
 
     return json.loads(json.dumps(d))
+
+
+def test_a_grasp_that_touches_nothing_is_not_ok(allegro_problem):
+    """Refined 60 m from the object, the hand is free of it but holds nothing: status no_contact."""
+    g = GraspSet.load(JUDGE_CASES / "allegro_cyl.npz")
+    obj = ObjectGeometry.from_mesh(JUDGE_CASES / "cyl6x12.obj")
+    ref = Refiner(allegro_problem.hand, obj, problem=allegro_problem)
+    far = ref.refine_one(g.wrist_pos[2] + [60.0, 0, 0], g.wrist_quat[2], g.joints[2])
+    assert far["status"] == "no_contact" and far["after"].penetration == 0.0
+    near = ref.refine_one(g.wrist_pos[2], g.wrist_quat[2], g.joints[2])
+    assert near["status"] == "ok"

@@ -198,7 +198,7 @@ def test_refined_grasp_stops_short_of_contact_in_proportion_to_the_squeeze():
         if np.isnan(a["grip_residual"]):
             continue
         t, q = a["wrist_pos"], a["wrist_quat"]
-        squeeze, _, contact = plain._squeeze(t, q, a["joints"])
+        squeeze, _, contact, _ = plain._squeeze(t, q, a["joints"])
         expected = hand.clip_joints(contact - beta * (squeeze - contact))
         if np.array_equal(b["joints"], a["joints"]):  # kept as solved only when the synced posture is not free
             assert synced.linearizer.exact_check(t, q, expected).penetration > 0
