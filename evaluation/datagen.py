@@ -34,7 +34,8 @@ from optigrasp.grasps import GraspSet
 from optigrasp.provenance import provenance
 from optigrasp.rotations import matrix_to_quat, rotvec_to_matrix
 
-from optigrasp.evaluation.judge import Judge, JudgeConfig, check_workers
+from optigrasp.checks import check_workers
+from optigrasp.evaluation.judge import Judge, JudgeConfig
 
 __all__ = ["DatagenConfig", "GraspSampler", "run_datagen", "sample_grasps", "object_seed"]
 

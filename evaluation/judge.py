@@ -37,6 +37,7 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from optigrasp.checks import check_grasps, check_workers
 from optigrasp.collision import IDENTITY, signed_distance
 from optigrasp.errors import InvalidConfig, InvalidGrasp
 from optigrasp.grasps import GraspSet, atomic_write_npz
@@ -481,17 +482,8 @@ class Judge:
 
 
 def _check(hand, grasps: GraspSet, workers: int = 1) -> None:
-    """That ``grasps`` are of ``hand`` (name and joint order) and ``workers`` a process count."""
-    if grasps.hand != hand.name or tuple(grasps.joint_names) != tuple(hand.joint_names):
-        raise InvalidGrasp(f"grasps are for hand {grasps.hand!r} with joints {list(grasps.joint_names)[:3]}...; "
-                           f"the hand given is {hand.name!r} with joints {list(hand.joint_names)[:3]}...")
+    check_grasps(hand, grasps)
     check_workers(workers)
-
-
-def check_workers(workers) -> None:
-    """That ``workers`` is a process count: a whole number, at least 1 (InvalidConfig if not)."""
-    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
-        raise InvalidConfig(f"workers must be a whole number of processes, at least 1; got {workers!r}")
 
 
 def _result(rows: list[dict], config: JudgeConfig, meta: dict | None = None) -> JudgeResult:

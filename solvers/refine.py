@@ -29,6 +29,7 @@ import time
 
 import numpy as np
 
+from optigrasp.checks import check_grasps, check_workers
 from optigrasp.grasps import GraspSet
 from optigrasp.provenance import provenance
 from optigrasp.rotations import slerp
@@ -479,9 +480,8 @@ def refine(hand, obj, grasps: GraspSet, config: RefineConfig | None = None, work
     depends only on that grasp, so the result does not depend on the number of workers.
     """
     config = config or RefineConfig.for_hand(hand)
-    from optigrasp.evaluation.judge import _check  # the judge's checks of the grasps' hand and of workers
-
-    _check(hand, grasps, workers)
+    check_grasps(hand, grasps)
+    check_workers(workers)
     if workers <= 1 or len(grasps) <= 1:
         return Refiner(hand, obj, config)(grasps, progress=progress)
     k = len(grasps)

@@ -77,3 +77,19 @@ def test_refine_with_a_bad_config_is_one_line(tmp_path):
     assert r.stderr.strip().splitlines() == ["optigrasp: error: unknown RefineConfig field(s): lambda_foo"]
     r = run("refine", str(tmp_path / "none.npz"), "--object", "mug_v00", "--set", "max_outer")
     assert r.returncode == 2 and r.stderr.strip().splitlines() == ["optigrasp: error: --set takes NAME=VALUE; got 'max_outer'"]
+
+
+def test_eval_of_joints_outside_their_limits_is_one_line(tmp_path):
+    from optigrasp import GraspSet
+
+    g = GraspSet.load(JUDGE_CASES / "allegro_sphere.npz").subset([0])
+    joints = np.array(g.joints)
+    joints[0, 5] = 10.0
+    bad = GraspSet(**{**{f: getattr(g, f) for f in ("hand", "joint_names", "wrist_pos", "wrist_quat", "pregrasp_wrist_pos",
+                                                   "pregrasp_wrist_quat", "pregrasp_joints", "squeeze_joints", "score", "status")},
+                      "joints": joints})
+    path = bad.save(tmp_path / "bad.npz")
+    r = run("eval", str(path), "--object", str(JUDGE_CASES / "sphere6cm.obj"))
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("optigrasp: error: joints of grasp 0 puts joint") and "outside its limits" in lines[0]

@@ -192,6 +192,28 @@ def test_judging_needs_the_grasps_hand_and_a_whole_number_of_workers(sphere_case
             judge(hand, obj, grasps, workers=bad)
 
 
+def with_joint(grasps: GraspSet, field: str, j: int, value: float) -> GraspSet:
+    arrays = {f: np.array(getattr(grasps, f)) for f in ("joints", "pregrasp_joints", "squeeze_joints")}
+    arrays[field][:, j] = value
+    return GraspSet(
+        hand=grasps.hand, joint_names=grasps.joint_names, wrist_pos=grasps.wrist_pos, wrist_quat=grasps.wrist_quat,
+        pregrasp_wrist_pos=grasps.pregrasp_wrist_pos, pregrasp_wrist_quat=grasps.pregrasp_wrist_quat,
+        score=grasps.score, status=grasps.status, **arrays,
+    )
+
+
+@pytest.mark.parametrize("field", ["joints", "pregrasp_joints", "squeeze_joints"])
+def test_joints_outside_their_limits_are_refused_by_judge_and_refine(sphere_case, field):
+    from optigrasp.solvers.refine import refine
+
+    hand, obj, grasps = sphere_case
+    bad = with_joint(grasps.subset([0, 1]), field, 3, 10.0)
+    with pytest.raises(InvalidGrasp, match=f"{field} of grasp 0 puts joint '{hand.joint_names[3]}' at 10 rad, outside its limits"):
+        judge(hand, obj, bad)
+    with pytest.raises(InvalidGrasp, match="outside its limits"):
+        refine(hand, obj, bad)
+
+
 def test_export_to_dexgraspbench(sphere_case, tmp_path):
     hand, _, grasps = sphere_case
     recs = dexgraspbench_records(grasps, "objects/sphere", 1.0)

@@ -1,0 +1,37 @@
+"""Argument checks shared by the judge, the refinement and the planner (one place, in the core)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from optigrasp.errors import InvalidConfig, InvalidGrasp
+
+__all__ = ["check_workers", "check_grasps", "JOINT_LIMIT_TOLERANCE_RAD"]
+
+JOINT_LIMIT_TOLERANCE_RAD = 1e-4  # rounding slack: a file written in float32 may sit just past a limit
+
+
+def check_workers(workers) -> None:
+    """That ``workers`` is a process count: a whole number, at least 1 (InvalidConfig if not)."""
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise InvalidConfig(f"workers must be a whole number of processes, at least 1; got {workers!r}")
+
+
+def check_grasps(hand, grasps) -> None:
+    """That ``grasps`` (a GraspSet) are of ``hand`` (name and joint order) and their joints —
+    grasp, pregrasp and squeeze — lie within the hand's limits (InvalidGrasp if not)."""
+    if grasps.hand != hand.name or tuple(grasps.joint_names) != tuple(hand.joint_names):
+        raise InvalidGrasp(f"grasps are for hand {grasps.hand!r} with joints {list(grasps.joint_names)[:3]}...; "
+                           f"the hand given is {hand.name!r} with joints {list(hand.joint_names)[:3]}...")
+    lo = hand.joint_lower - JOINT_LIMIT_TOLERANCE_RAD
+    hi = hand.joint_upper + JOINT_LIMIT_TOLERANCE_RAD
+    for field in ("joints", "pregrasp_joints", "squeeze_joints"):
+        th = getattr(grasps, field)
+        bad = (th < lo) | (th > hi)
+        if bad.any():
+            i, j = (int(v) for v in np.argwhere(bad)[0])
+            raise InvalidGrasp(
+                f"{field} of grasp {i} puts joint {hand.joint_names[j]!r} at {th[i, j]:.4g} rad, outside its limits "
+                f"[{hand.joint_lower[j]:.4g}, {hand.joint_upper[j]:.4g}] ({int(bad.any(axis=1).sum())} grasps out of range); "
+                "clip them with hand.clip_joints"
+            )
