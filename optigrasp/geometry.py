@@ -119,23 +119,39 @@ class CloudGeometryConfig:
             raise InvalidConfig("max_pieces must be at least 1")
 
 
+MAX_MESH_EXTENT_M = 1.0  # as for clouds: a larger object is not graspable, and usually millimetres
+
+
 def load_mesh(mesh_or_path) -> trimesh.Trimesh:
-    """A trimesh from a path (any format trimesh reads) or a Trimesh; raises InvalidMesh."""
+    """A trimesh from a path (any format trimesh reads) or a Trimesh; raises InvalidMesh.
+
+    Refused: unreadable files, meshes without faces, non-finite vertices, and meshes larger than
+    ``MAX_MESH_EXTENT_M`` (meshes are in metres). Messages name the file.
+    """
     if isinstance(mesh_or_path, trimesh.Trimesh):
-        mesh = mesh_or_path.copy()
+        mesh, label = mesh_or_path.copy(), "mesh"
     else:
         path = pathlib.Path(mesh_or_path)
+        label = str(path)
         if not path.is_file():
             raise InvalidMesh(f"{path}: no such mesh file")
         try:
             # process=False: merging near-duplicate vertices can break a watertight mesh
             mesh = trimesh.load(path, force="mesh", process=False)
+        except ImportError:  # trimesh reaches for an optional decoder when the bytes are no mesh it knows
+            raise InvalidMesh(f"{path}: not a mesh file trimesh can read (its content is not valid {path.suffix or 'mesh'} data)") from None
         except Exception as e:  # trimesh raises many types for unreadable files
             raise InvalidMesh(f"{path}: cannot read a mesh ({e})") from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise InvalidMesh("mesh has no faces")
+        raise InvalidMesh(f"{label}: mesh has no faces")
     if not np.isfinite(mesh.vertices).all():
-        raise InvalidMesh("mesh has NaN or inf vertices")
+        raise InvalidMesh(f"{label}: mesh has NaN or inf vertices")
+    extent = float(np.max(mesh.vertices.max(0) - mesh.vertices.min(0)))
+    if extent > MAX_MESH_EXTENT_M:
+        raise InvalidMesh(
+            f"{label}: mesh spans {extent:.3g} m, more than the {MAX_MESH_EXTENT_M} m of any graspable object; "
+            "is it in millimetres? Meshes are in metres (scale it, e.g. mesh.apply_scale(0.001))"
+        )
     return mesh
 
 
@@ -187,19 +203,20 @@ class ObjectGeometry:
         timings = {}
         t0 = time.perf_counter()
         mesh = load_mesh(mesh_or_path)
+        label = name or (str(mesh_or_path) if not isinstance(mesh_or_path, trimesh.Trimesh) else "mesh")
         if not mesh.is_watertight:
             mesh.merge_vertices()
             trimesh.repair.fill_holes(mesh)
             trimesh.repair.fix_normals(mesh)
             if not mesh.is_watertight:
                 raise InvalidMesh(
-                    f"mesh {name or ''} is not watertight and trimesh cannot repair it; "
+                    f"{label}: mesh is not watertight and trimesh cannot repair it; "
                     "an object needs a closed surface (repair it, or build geometry from its points with from_cloud)"
                 )
         if mesh.volume <= 0:
             trimesh.repair.fix_inversion(mesh)
         if mesh.volume <= 0:
-            raise InvalidMesh("mesh encloses no volume")
+            raise InvalidMesh(f"{label}: mesh encloses no volume")
         timings["load"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         pieces = [ConvexPiece.from_points(v) for v in decompose(mesh, coacd)]

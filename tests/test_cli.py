@@ -93,3 +93,16 @@ def test_eval_of_joints_outside_their_limits_is_one_line(tmp_path):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("optigrasp: error: joints of grasp 0 puts joint") and "outside its limits" in lines[0]
+
+
+@pytest.mark.parametrize("command", ["eval", "refine"])
+def test_a_mesh_in_millimetres_is_one_line(tmp_path, command):
+    import trimesh
+
+    path = tmp_path / "box_mm.obj"
+    trimesh.creation.box([100.0, 100.0, 100.0]).export(path)
+    r = run(command, str(JUDGE_CASES / "allegro_sphere.npz"), "--object", str(path), "--out" if command == "refine" else "--json",
+            *([str(tmp_path / "out.npz")] if command == "refine" else []))
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "mesh spans 100 m" in lines[0] and "millimetres" in lines[0]

@@ -207,3 +207,29 @@ def test_shape_distance_is_the_nearest_piece(mug, rng):
         assert np.all(g.piece_box_distances(T[:3, 3]) - reach <= np.array(brute) + 1e-9)
         d_cut = g.shape_distance(shape, T, reach, cutoff=0.005)[0]
         assert d_cut == pytest.approx(min(brute), abs=1e-9) if min(brute) <= 0.005 else d_cut > 0.005
+
+
+def test_bad_meshes_are_refused_with_the_file_named(tmp_path):
+    from optigrasp.errors import InvalidMesh
+
+    big = trimesh.creation.box([100.0, 100.0, 100.0])  # a 10 cm box written in millimetres
+    with pytest.raises(InvalidMesh, match=r"spans 100 m.*millimetres"):
+        ObjectGeometry.from_mesh(big)
+    path = tmp_path / "box_mm.obj"
+    big.export(path)
+    with pytest.raises(InvalidMesh, match=rf"{path}: mesh spans 100 m"):
+        ObjectGeometry.from_mesh(path)
+    noise = tmp_path / "random.stl"
+    noise.write_bytes(np.random.default_rng(0).bytes(2000))
+    with pytest.raises(InvalidMesh, match=rf"{noise}: (not a mesh file|cannot read)"):
+        ObjectGeometry.from_mesh(noise)
+    text = tmp_path / "notamesh.obj"
+    text.write_text("hello\n")
+    with pytest.raises(InvalidMesh, match=rf"{text}: mesh has no faces"):
+        ObjectGeometry.from_mesh(text)
+    open_box = trimesh.creation.icosphere(subdivisions=2, radius=0.03)
+    open_box.update_faces(np.arange(len(open_box.faces)) >= 40)  # a patch gone: a hole trimesh cannot fill
+    leaky = tmp_path / "leaky.obj"
+    open_box.export(leaky)
+    with pytest.raises(InvalidMesh, match=rf"{leaky}: mesh is not watertight"):
+        ObjectGeometry.from_mesh(leaky)
