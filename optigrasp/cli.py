@@ -18,6 +18,22 @@ __all__ = ["main"]
 log = logging.getLogger("optigrasp")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the command's one-line errors (``optigrasp: error: ...``, exit status 2)."""
+
+    def error(self, message):
+        self.exit(2, f"optigrasp: error: {self.prog.removeprefix('optigrasp ')}: {message}\n")
+
+
+def _usage_error(message: str):
+    from optigrasp.errors import OptigraspError
+
+    class UsageError(OptigraspError):
+        pass
+
+    return UsageError(message)
+
+
 def _cmd_demo(args) -> int:
     import numpy as np
 
@@ -44,7 +60,7 @@ def _cmd_hands(args) -> int:
             print(name)
         return 0
     if args.name is None:
-        raise SystemExit("optigrasp: error: give a hand name: " + ", ".join(known_hands()))
+        raise _usage_error(f"hands {args.action}: give a hand name: " + ", ".join(known_hands()))
     hand = load_hand(args.name)
     if args.action == "show":
         print(hand.summary())
@@ -93,7 +109,7 @@ def _cmd_objects(args) -> int:
                 print(f"{name} ({len(members)}): {' '.join(members)}")
         return 0
     if not args.name:
-        raise SystemExit("optigrasp: error: give an object name (`optigrasp objects list` prints them)")
+        raise _usage_error("objects path: give an object name (`optigrasp objects list` prints them)")
     print(object_path(args.name))
     return 0
 
@@ -213,6 +229,8 @@ def _cmd_render(args) -> int:
     from optigrasp.evaluation.render import RenderConfig, render_grasp, save_png, tile_images
 
     grasps, hand = _load_grasps(args.grasps, args.hand)
+    if len(grasps) == 0:
+        raise InvalidGraspFile(f"{args.grasps} holds no grasps: nothing to render")
     obj, _ = _object_geometry(args.object)
     if args.grid:
         n = min(args.grid, len(grasps))
@@ -244,8 +262,6 @@ def _cmd_datagen(args) -> int:
     from optigrasp.evaluation.datagen import run_datagen
     from optigrasp.objects import resolve_object_names
 
-    if args.per_object < 1:
-        raise SystemExit("optigrasp: error: --per-object must be at least 1")
     names = resolve_object_names(args.objects)
     command = "optigrasp " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and sys.argv[0].endswith("optigrasp") else None
     info = run_datagen(
@@ -283,22 +299,39 @@ def _cmd_dataset(args) -> int:
     return 0
 
 
+def _cmd_train(args) -> int:
+    import shlex
+
+    from optigrasp.hands import load_hand
+    from optigrasp.prior.cvae import CVAEConfig
+    from optigrasp.prior.train import TrainConfig, train_cvae
+
+    hand = load_hand(args.hand)
+    dataset = args.dataset or str(__import__("optigrasp.assets", fromlist=["path"]).path("datasets", hand.name))
+    command = "optigrasp " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and sys.argv[0].endswith("optigrasp") else None
+    config = CVAEConfig(encoder=args.encoder, latent=args.latent)
+    train = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed, fraction=args.fraction, threads=args.threads)
+    path = train_cvae(hand, dataset, args.out, config, train, progress=sys.stderr.isatty(), command=command)
+    print(f"checkpoint {path} (sidecar {path.with_suffix('.json')})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="optigrasp", description="Dexterous grasp planning for multi-finger hands.")
+    parser = _Parser(prog="optigrasp", description="Dexterous grasp planning for multi-finger hands.")
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("demo", help="load each hand, print its summary and write a picture of it")
     p.add_argument("--hand", help="only this hand")
     p.add_argument("--out", default="optigrasp-demo", help="folder for the PNG files (default: optigrasp-demo)")
-    p.add_argument("--width", type=int, default=800)
-    p.add_argument("--height", type=int, default=600)
+    p.add_argument("--width", type=_positive_int, default=800)
+    p.add_argument("--height", type=_positive_int, default=600)
     p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser("hands", help="list hands, show one, or generate its contact candidate points")
     p.add_argument("action", choices=["list", "show", "contacts"])
     p.add_argument("name", nargs="?")
-    p.add_argument("--n-points", type=int, default=50)
+    p.add_argument("--n-points", type=_positive_int, default=50)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--write", action="store_true", help="store the points in assets/hands/NAME.json")
     p.set_defaults(func=_cmd_hands)
@@ -314,7 +347,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--object", required=True, help="the object's mesh file, or the name of a bundled object")
     p.add_argument("--hand", help="hand name (default: the one in the grasp file)")
     p.add_argument("--setting", choices=["fc", "seed"], default="fc")
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--workers", type=_positive_int, default=1)
     p.add_argument("--json", action="store_true", help="print one JSON line of aggregates")
     p.set_defaults(func=_cmd_eval)
 
@@ -325,7 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="grasp file to write (default: GRASPS.refined.npz beside the input)")
     p.add_argument("--config", help="JSON file of RefineConfig fields (the others keep the hand's defaults)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="one RefineConfig field (JSON value); repeatable, after --config")
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--workers", type=_positive_int, default=1)
     p.add_argument("--json", action="store_true", help="print one JSON line of aggregates")
     p.set_defaults(func=_cmd_refine)
 
@@ -336,9 +369,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="PNG file to write")
     group = p.add_mutually_exclusive_group()
     group.add_argument("--index", type=int, default=0)
-    group.add_argument("--grid", type=int, help="the first N grasps in a grid")
-    p.add_argument("--width", type=int, default=800)
-    p.add_argument("--height", type=int, default=600)
+    group.add_argument("--grid", type=_positive_int, help="the first N grasps in a grid")
+    p.add_argument("--width", type=_positive_int, default=800)
+    p.add_argument("--height", type=_positive_int, default=600)
     p.set_defaults(func=_cmd_render)
 
     p = sub.add_parser("export", help="write grasps in DexGraspBench's format (one .npz per grasp)")
@@ -351,9 +384,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("datagen", help="generate (or continue) a grasp dataset in MuJoCo; resumable")
     p.add_argument("--hand", default="allegro")
     p.add_argument("--objects", required=True, help="a set name (train, validation) or comma-separated object names")
-    p.add_argument("--per-object", type=int, required=True, help="accepted grasps wanted per object")
+    p.add_argument("--per-object", type=_positive_int, required=True, help="accepted grasps wanted per object")
     p.add_argument("--out", required=True, help="dataset folder (created, or continued)")
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--workers", type=_positive_int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--backend", choices=["local", "ray"], default="local")
     p.set_defaults(func=_cmd_datagen)
@@ -363,7 +396,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_dataset)
+
+    p = sub.add_parser("train", help="train a learned part (the grasp CVAE); resumable")
+    p.add_argument("what", choices=["cvae"])
+    p.add_argument("--hand", default="allegro")
+    p.add_argument("--dataset", help="grasp dataset folder (default: the bundled one of the hand)")
+    p.add_argument("--out", required=True, help="run folder (created, or resumed)")
+    p.add_argument("--epochs", type=_positive_int, default=60)
+    p.add_argument("--batch-size", type=_positive_int, default=128)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fraction", type=float, default=1.0, help="share of each object's grasps to train on")
+    p.add_argument("--encoder", choices=["bps", "pointnet"], default="bps")
+    p.add_argument("--latent", type=_positive_int, default=4)
+    p.add_argument("--threads", type=_positive_int, default=2)
+    p.set_defaults(func=_cmd_train)
     return parser
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, not {value}")
+    return value
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -385,6 +443,10 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # output piped into e.g. `head`, which stopped reading: not an error
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
         return 0
+    except OSError as e:  # a file that cannot be read or written: the input's fault, named
+        where = f": {e.filename}" if e.filename else ""
+        print(f"optigrasp: error: {e.strerror or e}{where}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

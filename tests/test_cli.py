@@ -106,3 +106,43 @@ def test_a_mesh_in_millimetres_is_one_line(tmp_path, command):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "mesh spans 100 m" in lines[0] and "millimetres" in lines[0]
+
+
+def one_line_error(r, contains: str):
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("optigrasp: error: ") and contains in lines[0], r.stderr
+    assert "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("args,contains", [
+    (["hands", "show"], "give a hand name"),
+    (["objects", "path"], "give an object name"),
+    (["datagen", "--objects", "train", "--per-object", "0", "--out", "x"], "--per-object: must be at least 1"),
+    (["render", "g.npz", "--object", "o", "--out", "p.png", "--grid", "-2"], "--grid: must be at least 1"),
+    (["render", "g.npz", "--object", "o", "--out", "p.png", "--grid", "0"], "--grid: must be at least 1"),
+    (["render", "g.npz", "--object", "o", "--out", "p.png", "--width", "0"], "--width: must be at least 1"),
+    (["render", "g.npz", "--object", "o", "--out", "p.png", "--width", "-5"], "--width: must be at least 1"),
+    (["eval", "g.npz", "--object", "o", "--workers", "0"], "--workers: must be at least 1"),
+    (["hands", "nonsense"], "invalid choice"),
+])
+def test_bad_arguments_are_one_line_with_status_2(tmp_path, args, contains):
+    one_line_error(run(*args, cwd=tmp_path), contains)
+
+
+def test_demo_with_a_bad_width_leaves_no_folder(tmp_path):
+    one_line_error(run("demo", "--width", "0", "--out", str(tmp_path / "demo")), "--width: must be at least 1")
+    assert not (tmp_path / "demo").exists()
+
+
+def test_render_errors_are_one_line(tmp_path):
+    from optigrasp import GraspSet
+
+    g = GraspSet.load(JUDGE_CASES / "allegro_sphere.npz")
+    (tmp_path / "file").write_text("a regular file")
+    sphere = str(JUDGE_CASES / "sphere6cm.obj")
+    r = run("render", str(JUDGE_CASES / "allegro_sphere.npz"), "--object", sphere, "--out", str(tmp_path / "file" / "p.png"),
+            "--width", "64", "--height", "48")
+    one_line_error(r, "file")
+    empty = g.subset(np.zeros(len(g), dtype=bool)).save(tmp_path / "empty.npz")
+    one_line_error(run("render", str(empty), "--object", sphere, "--out", str(tmp_path / "p.png")), "holds no grasps")
