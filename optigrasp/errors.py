@@ -22,6 +22,7 @@ __all__ = [
     "InvalidDataset",
     "RenderUnavailable",
     "CompilerUnavailable",
+    "InvalidCheckpoint",
 ]
 
 
@@ -85,3 +86,7 @@ class RenderUnavailable(OptigraspError):
 class CompilerUnavailable(OptigraspError):
     """A compiled refinement problem (``RefineConfig(jit=True)``) was asked for, but no C
     compiler could build it; the message names the compiler tried and its output."""
+
+
+class InvalidCheckpoint(OptigraspError):
+    """A model checkpoint that is missing, unreadable, or made for another hand or joint order."""

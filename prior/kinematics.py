@@ -49,8 +49,11 @@ class TorchKinematics(torch.nn.Module):
 
     def forward(self, wrist_pos: torch.Tensor, wrist_quat: torch.Tensor, joints: torch.Tensor):
         """World rotations (B, nb, 3, 3) and positions (B, nb, 3) of every body."""
+        return self.forward_rot(wrist_pos, quat_to_matrix_torch(wrist_quat), joints)
+
+    def forward_rot(self, wrist_pos: torch.Tensor, R_w: torch.Tensor, joints: torch.Tensor):
+        """As :meth:`forward`, with the wrist orientation as (B, 3, 3) rotation matrices."""
         dtype = wrist_pos.dtype
-        R_w = quat_to_matrix_torch(wrist_quat)
         angles = joints - self.joint_ref.to(dtype)
         s, c = torch.sin(angles)[..., None, None], torch.cos(angles)[..., None, None]
         eye = torch.eye(3, dtype=dtype, device=wrist_pos.device)
@@ -74,6 +77,10 @@ class TorchKinematics(torch.nn.Module):
 
     def points(self, wrist_pos, wrist_quat, joints, bodies: torch.Tensor, local_points: torch.Tensor) -> torch.Tensor:
         """(B, N, 3) world positions of points ``local_points`` (N, 3) fixed in ``bodies`` (N,)."""
-        R, p = self.forward(wrist_pos, wrist_quat, joints)
+        return self.points_rot(wrist_pos, quat_to_matrix_torch(wrist_quat), joints, bodies, local_points)
+
+    def points_rot(self, wrist_pos, wrist_rot, joints, bodies: torch.Tensor, local_points: torch.Tensor) -> torch.Tensor:
+        """As :meth:`points`, with the wrist orientation as (B, 3, 3) rotation matrices."""
+        R, p = self.forward_rot(wrist_pos, wrist_rot, joints)
         local = local_points.to(wrist_pos.dtype)
         return p[:, bodies] + (R[:, bodies] @ local[..., None])[..., 0]

@@ -1,0 +1,91 @@
+"""Checkpoints of the learned parts: a torch state dict (read with ``weights_only=True``) and a JSON sidecar.
+
+``<name>.pt`` holds tensors only; ``<name>.json`` says what they are: the kind of model, the
+hand, its joint names (in order), the model's config, the normalisation, the dataset's hash,
+the commit and the final losses. A checkpoint whose sidecar names another hand or another joint
+order than the hand it is loaded for is refused (:class:`~optigrasp.errors.InvalidCheckpoint`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import tempfile
+
+import torch
+
+from optigrasp import assets
+from optigrasp.dataset import write_json_atomic
+from optigrasp.errors import InvalidCheckpoint
+
+__all__ = ["save_checkpoint", "load_checkpoint", "shipped_checkpoint", "atomic_torch_save"]
+
+
+def atomic_torch_save(obj, path) -> pathlib.Path:
+    """``torch.save`` to a temporary file in the same folder, then rename."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def save_checkpoint(path, state_dict: dict, sidecar: dict) -> pathlib.Path:
+    """Write ``path`` (.pt, the state dict) and its sidecar ``path`` with suffix .json."""
+    path = pathlib.Path(path).with_suffix(".pt")
+    atomic_torch_save({k: v.detach().cpu().contiguous() for k, v in state_dict.items()}, path)
+    write_json_atomic(path.with_suffix(".json"), sidecar)
+    return path
+
+
+def load_checkpoint(path, kind: str, hand=None) -> tuple[dict, dict]:
+    """(state dict, sidecar) of the checkpoint at ``path``, checked against ``kind`` and ``hand``.
+
+    Raises InvalidCheckpoint when a file is missing or unreadable, the sidecar is of another kind
+    of model, or (``hand`` given) of another hand or joint order.
+    """
+    path = pathlib.Path(path).with_suffix(".pt")
+    side = path.with_suffix(".json")
+    if not path.is_file() or not side.is_file():
+        raise InvalidCheckpoint(f"{path}: checkpoint needs both {path.name} and {side.name}")
+    try:
+        sidecar = json.loads(side.read_text())
+    except json.JSONDecodeError as e:
+        raise InvalidCheckpoint(f"{side}: not valid JSON ({e})") from None
+    if sidecar.get("kind") != kind:
+        raise InvalidCheckpoint(f"{path}: a {sidecar.get('kind')!r} checkpoint, not a {kind!r} one")
+    if hand is not None:
+        if sidecar.get("hand") != hand.name:
+            raise InvalidCheckpoint(f"{path}: made for hand {sidecar.get('hand')!r}, not {hand.name!r}")
+        if list(sidecar.get("joint_names", [])) != list(hand.joint_names):
+            raise InvalidCheckpoint(
+                f"{path}: joint order {sidecar.get('joint_names')} differs from hand {hand.name!r}'s {list(hand.joint_names)}"
+            )
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a damaged or non-tensor file: torch raises several kinds
+        raise InvalidCheckpoint(f"{path}: unreadable state dict ({e})") from None
+    if not isinstance(state, dict):
+        raise InvalidCheckpoint(f"{path}: not a state dict")
+    return state, sidecar
+
+
+def shipped_checkpoint(kind: str, hand_name: str) -> pathlib.Path:
+    """Path of the checkpoint of ``kind`` for ``hand_name`` shipped in assets/checkpoints."""
+    path = assets.path("checkpoints", f"{kind}_{hand_name}.pt")
+    if not path.is_file():
+        have = sorted(p.stem for p in assets.path("checkpoints").glob(f"{kind}_*.pt")) if assets.path("checkpoints").is_dir() else []
+        raise InvalidCheckpoint(
+            f"no shipped {kind} checkpoint for hand {hand_name!r}; shipped: {', '.join(h.split('_', 1)[1] for h in have) or 'none'}"
+            f" (train one with `optigrasp train {kind}` and load it by path)"
+        )
+    return path

@@ -1,0 +1,245 @@
+"""DVGG's grasp CVAE: an object encoder, q(z | cloud, grasp) and p(grasp | z, cloud), and its losses.
+
+Grasp vector (in the cloud's canonical frame, :mod:`optigrasp.prior.frames`), of size 9 + n:
+wrist translation / ``TRANSLATION_SCALE``, the continuous 6-D rotation (the first two columns
+of the wrist rotation matrix, Zhou et al. 2019), and the joints mapped to [−1, 1] by their
+limits. Object encoders: ``pointnet`` (a shared per-point MLP and a max over points) or ``bps``
+(a basis point set: the distance from each of a fixed set of points to the cloud, as GrabNet
+does, then an MLP). Both are invariant to the order of the points.
+
+Losses of the seed (each a mean over the batch; distances in metres):
+
+- ``kl``: KL(q(z | ·) ‖ N(0, I)), summed over the latent dimensions;
+- ``hand``: mean distance between the predicted and the true hand points (the contact
+  candidates plus the key points of the collision geoms), through the torch kinematics;
+- ``joint``: L1 of the normalized joints;
+- ``contact_h2o``: distance to the cloud of the contact candidates that touch the object in the
+  true grasp (within ``CONTACT_M``);
+- ``contact_o2h``: for the cloud points near the true hand (within ``NEAR_M``), the error of
+  their distance to the predicted hand;
+- ``penetration``: depth of the predicted hand points inside the cloud, the inside judged by the
+  normal of the nearest cloud point.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+from torch import nn
+
+from optigrasp.errors import InvalidConfig
+
+__all__ = ["CVAEConfig", "GraspCVAE", "HandPoints", "GraspCodec", "LOSS_NAMES", "cvae_losses", "rot6d_to_matrix"]
+
+TRANSLATION_SCALE = 0.1  # m: wrist translations are of this order around the centroid
+CONTACT_M = 0.005  # a contact candidate within this distance of the cloud touches the object
+NEAR_M = 0.01  # cloud points within this distance of the true hand enter the object→hand loss
+LOSS_NAMES = ("kl", "hand", "joint", "contact_h2o", "contact_o2h", "penetration")
+
+
+@dataclasses.dataclass(frozen=True)
+class CVAEConfig:
+    """Sizes and loss weights of the CVAE.
+
+    Attributes:
+        encoder: ``bps`` or ``pointnet``.
+        latent: latent size (DVGG: 4).
+        width: hidden width of the grasp encoder and decoder MLPs.
+        object_features: size of the object feature.
+        n_points: points of the cloud the object encoder sees (farthest point sampling).
+        n_basis: basis points of the ``bps`` encoder, in a ball of ``basis_radius_m``.
+        basis_radius_m: radius of that ball, m (objects are 5–20 cm across).
+        weights: the loss weights, by name (DVGG: kl 0.1, hand 30, joint 0.5, contacts 30, penetration 1).
+    """
+
+    encoder: str = "bps"
+    latent: int = 4
+    width: int = 256
+    object_features: int = 256
+    n_points: int = 512
+    n_basis: int = 512
+    basis_radius_m: float = 0.15
+    weights: tuple[tuple[str, float], ...] = (
+        ("kl", 0.1), ("hand", 30.0), ("joint", 0.5), ("contact_h2o", 30.0), ("contact_o2h", 30.0), ("penetration", 1.0),
+    )
+
+    def __post_init__(self):
+        if self.encoder not in ("bps", "pointnet"):
+            raise InvalidConfig(f"encoder must be 'bps' or 'pointnet', not {self.encoder!r}")
+        for name in ("latent", "width", "object_features", "n_points", "n_basis"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise InvalidConfig(f"{name} must be a positive integer, not {getattr(self, name)!r}")
+        if not self.basis_radius_m > 0:
+            raise InvalidConfig("basis_radius_m must be > 0")
+        unknown = sorted({k for k, _ in self.weights} - set(LOSS_NAMES))
+        if unknown:
+            raise InvalidConfig(f"unknown loss weights {unknown}; losses: {', '.join(LOSS_NAMES)}")
+        object.__setattr__(self, "weights", tuple((str(k), float(v)) for k, v in self.weights))
+
+    def weight(self, name: str) -> float:
+        return dict(self.weights).get(name, 0.0)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["weights"] = dict(self.weights)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CVAEConfig":
+        d = dict(d)
+        if "weights" in d:
+            d["weights"] = tuple(dict(d["weights"]).items())
+        return cls(**d)
+
+
+def rot6d_to_matrix(x: torch.Tensor) -> torch.Tensor:
+    """(B, 3, 3) rotations from (B, 6) continuous representations (two columns, Gram–Schmidt)."""
+    a, b = x[..., :3], x[..., 3:]
+    e1 = a / a.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    b = b - (e1 * b).sum(-1, keepdim=True) * e1
+    e2 = b / b.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+    e3 = torch.cross(e1, e2, dim=-1)
+    return torch.stack([e1, e2, e3], dim=-1)
+
+
+class GraspCodec:
+    """Grasp (wrist position, wrist rotation matrix, joints) ↔ the network's grasp vector."""
+
+    def __init__(self, joint_lower: np.ndarray, joint_upper: np.ndarray):
+        self.lower = torch.tensor(np.asarray(joint_lower), dtype=torch.float32)
+        self.upper = torch.tensor(np.asarray(joint_upper), dtype=torch.float32)
+        self.size = 9 + len(joint_lower)
+
+    def encode(self, t: torch.Tensor, R: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
+        th = 2 * (joints - self.lower) / (self.upper - self.lower) - 1
+        return torch.cat([t / TRANSLATION_SCALE, R[..., :, 0], R[..., :, 1], th], dim=-1)
+
+    def decode(self, g: torch.Tensor):
+        """(t, R, normalized joints, joints) of grasp vectors (B, 9 + n)."""
+        t = g[..., :3] * TRANSLATION_SCALE
+        R = rot6d_to_matrix(g[..., 3:9])
+        th_n = g[..., 9:]
+        joints = self.lower + (th_n + 1) / 2 * (self.upper - self.lower)
+        return t, R, th_n, joints
+
+
+def _mlp(sizes: list[int], last_activation: bool = False) -> nn.Sequential:
+    layers = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2 or last_activation:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class PointNetEncoder(nn.Module):
+    """Shared per-point MLP (3 → 64 → 128 → F) and a max over the points."""
+
+    def __init__(self, features: int):
+        super().__init__()
+        self.point_mlp = _mlp([3, 64, 128, features], last_activation=False)
+
+    def forward(self, cloud: torch.Tensor) -> torch.Tensor:
+        return self.point_mlp(cloud).max(dim=1).values
+
+
+class BPSEncoder(nn.Module):
+    """Basis point set: distance from each fixed basis point to the cloud, then an MLP."""
+
+    def __init__(self, features: int, n_basis: int, radius: float):
+        super().__init__()
+        g = np.random.default_rng(0)  # the basis is part of the model, fixed for every checkpoint
+        u = g.normal(size=(n_basis, 3))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        basis = u * radius * g.uniform(size=(n_basis, 1)) ** (1 / 3)
+        self.register_buffer("basis", torch.tensor(basis, dtype=torch.float32))
+        self.mlp = _mlp([n_basis, 512, features], last_activation=False)
+        self.scale = 1.0 / radius
+
+    def forward(self, cloud: torch.Tensor) -> torch.Tensor:
+        d = torch.cdist(self.basis.expand(cloud.shape[0], -1, -1), cloud).min(dim=2).values
+        return self.mlp(d * self.scale)
+
+
+class GraspCVAE(nn.Module):
+    """q(z | cloud, grasp) and p(grasp | z, cloud) of DVGG, with a shared object encoder."""
+
+    def __init__(self, config: CVAEConfig, grasp_size: int):
+        super().__init__()
+        self.config = config
+        c = config
+        if c.encoder == "bps":
+            self.object_encoder = BPSEncoder(c.object_features, c.n_basis, c.basis_radius_m)
+        else:
+            self.object_encoder = PointNetEncoder(c.object_features)
+        self.encoder = _mlp([c.object_features + grasp_size, c.width, c.width, 2 * c.latent])
+        self.decoder = _mlp([c.object_features + c.latent, c.width, c.width, grasp_size])
+
+    def encode(self, features: torch.Tensor, grasp: torch.Tensor):
+        mu, logvar = self.encoder(torch.cat([features, grasp], dim=-1)).chunk(2, dim=-1)
+        return mu, logvar.clamp(-10, 10)
+
+    def decode(self, features: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return self.decoder(torch.cat([features, z], dim=-1))
+
+    def forward(self, cloud: torch.Tensor, grasp: torch.Tensor, noise: torch.Tensor):
+        """Reconstructed grasp vectors, mu, logvar (training: z = mu + σ · noise)."""
+        f = self.object_encoder(cloud)
+        mu, logvar = self.encode(f, grasp)
+        z = mu + torch.exp(0.5 * logvar) * noise
+        return self.decode(f, z), mu, logvar
+
+
+class HandPoints(nn.Module):
+    """Points fixed on the hand for the losses: contact candidates, then collision-geom key points."""
+
+    def __init__(self, hand):
+        super().__init__()
+        cc = hand.contact_candidates
+        bodies, local, radius = [cc.body], [cc.pos], [np.zeros(len(cc))]
+        for g in hand.geoms:
+            bodies.append(np.full(len(g.key_points), g.body))
+            local.append(g.key_points @ g.rot.T + g.pos)
+            radius.append(np.full(len(g.key_points), g.radius))
+        self.n_contact = len(cc)
+        self.kin = hand.torch_kinematics()
+        self.register_buffer("bodies", torch.tensor(np.concatenate(bodies), dtype=torch.long), persistent=False)
+        self.register_buffer("local", torch.tensor(np.concatenate(local), dtype=torch.float32), persistent=False)
+        self.register_buffer("radius", torch.tensor(np.concatenate(radius), dtype=torch.float32), persistent=False)
+
+    def forward(self, t: torch.Tensor, R: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
+        return self.kin.points_rot(t, R, joints, self.bodies, self.local)
+
+
+def cvae_losses(hand_points: HandPoints, codec: GraspCodec, pred: torch.Tensor, target: torch.Tensor,
+                mu: torch.Tensor, logvar: torch.Tensor, cloud: torch.Tensor, normals: torch.Tensor) -> dict:
+    """The named losses (see the module docstring) of predicted grasp vectors against the true ones.
+
+    ``cloud``, ``normals``: (B, N, 3) the object's points and outward normals, canonical frame.
+    """
+    t_p, R_p, thn_p, th_p = codec.decode(pred)
+    t_g, R_g, thn_g, th_g = codec.decode(target)
+    H_p = hand_points(t_p, R_p, th_p)
+    with torch.no_grad():
+        H_g = hand_points(t_g, R_g, th_g)
+    out = {"kl": (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(-1)).mean()}
+    out["hand"] = (H_p - H_g).norm(dim=-1).mean()
+    out["joint"] = (thn_p - thn_g).abs().mean()
+    nc = hand_points.n_contact
+    D_p = torch.cdist(H_p, cloud)  # (B, Nh, N)
+    with torch.no_grad():
+        D_g = torch.cdist(H_g, cloud)
+        touching = (D_g[:, :nc].min(dim=2).values < CONTACT_M).float()
+        d_o2h_g, _ = D_g.min(dim=1)  # (B, N)
+        near = (d_o2h_g < NEAR_M).float()
+    d_h2o_p, nearest = D_p.min(dim=2)  # (B, Nh)
+    out["contact_h2o"] = (d_h2o_p[:, :nc] * touching).sum() / touching.sum().clamp_min(1.0)
+    d_o2h_p = D_p.min(dim=1).values
+    out["contact_o2h"] = ((d_o2h_p - d_o2h_g).abs() * near).sum() / near.sum().clamp_min(1.0)
+    p_near = torch.gather(cloud, 1, nearest[..., None].expand(-1, -1, 3))
+    n_near = torch.gather(normals, 1, nearest[..., None].expand(-1, -1, 3))
+    signed = ((H_p - p_near) * n_near).sum(-1) - hand_points.radius
+    out["penetration"] = torch.relu(-signed).mean()
+    return out

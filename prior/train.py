@@ -1,0 +1,223 @@
+"""Training of the grasp CVAE: resumable, logged, on a CPU.
+
+``train_cvae(hand, dataset_dir, out_dir, ...)`` writes into ``out_dir``:
+
+- ``trainset.npz``: the grasps and clouds in canonical frames (built once, read back on resume);
+- ``state.pt``: model, optimizer and the epoch reached, after every epoch (atomic; resume point);
+- ``log.jsonl``: one JSON line per epoch (training and validation losses, seconds);
+- ``cvae_<hand>.pt`` and ``.json``: the final model's state dict and sidecar.
+
+Killed at any moment and run again with the same arguments, training goes on from the last
+finished epoch; every epoch's batches and augmentations derive from (seed, epoch), so the
+result does not depend on where it was interrupted. 10 % of the dataset's objects (seeded) are
+held out for the validation losses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import pathlib
+import time
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from optigrasp.dataset import GraspDataset
+from optigrasp.errors import InvalidConfig
+from optigrasp.prior.checkpoint import atomic_torch_save, save_checkpoint
+from optigrasp.prior.cvae import LOSS_NAMES, CVAEConfig, GraspCodec, GraspCVAE, HandPoints, cvae_losses
+from optigrasp.prior.data import TrainingSet, augment, build_training_set, dataset_hash
+from optigrasp.prior.sampler import KIND
+from optigrasp.provenance import provenance
+
+__all__ = ["TrainConfig", "train_cvae", "batch_tensors"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings.
+
+    Attributes:
+        epochs: passes over the training grasps.
+        batch_size: grasps per step.
+        lr: Adam learning rate (cosine decay to ``lr / 20`` over the epochs).
+        seed: seeds the object split, batches, point subsets, augmentations and the noise.
+        fraction: share of each object's grasps used (data-size studies).
+        val_fraction: share of the objects held out for validation.
+        augment_rad: largest small rotation of the augmentation, rad.
+        kl_warmup_epochs: the KL weight ramps from 0 to its value over these first epochs, so
+            that the decoder learns to use the latent before the KL term compresses it.
+        threads: torch threads.
+    """
+
+    epochs: int = 60
+    batch_size: int = 128
+    lr: float = 1e-3
+    seed: int = 0
+    fraction: float = 1.0
+    val_fraction: float = 0.1
+    augment_rad: float = 0.25
+    kl_warmup_epochs: int = 5
+    threads: int = 2
+
+    def __post_init__(self):
+        if not isinstance(self.kl_warmup_epochs, int) or self.kl_warmup_epochs < 0:
+            raise InvalidConfig("kl_warmup_epochs must be a whole number >= 0")
+        for name in ("epochs", "batch_size", "threads"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise InvalidConfig(f"{name} must be a positive integer, not {v!r}")
+        if not self.lr > 0:
+            raise InvalidConfig("lr must be > 0")
+        if not 0 < self.fraction <= 1:
+            raise InvalidConfig("fraction must be in (0, 1]")
+        if not 0 < self.val_fraction < 1:
+            raise InvalidConfig("val_fraction must be in (0, 1)")
+
+
+def batch_tensors(ts: TrainingSet, idx: np.ndarray, codec: GraspCodec, n_points: int, rng: np.random.Generator, augment_rad: float):
+    """(cloud, normals, grasp vectors) of grasps ``idx``: a random point subset, rotated together."""
+    k = len(idx)
+    obj = ts.object_index[idx]
+    pick = np.argsort(rng.random((k, ts.clouds.shape[1])), axis=1)[:, :n_points]
+    cloud = ts.clouds[obj[:, None], pick]
+    normals = ts.normals[obj[:, None], pick]
+    A = augment(rng, k, augment_rad) if augment_rad >= 0 else np.broadcast_to(np.eye(3), (k, 3, 3))
+    cloud = np.einsum("kij,knj->kni", A, cloud)
+    normals = np.einsum("kij,knj->kni", A, normals)
+    t = np.einsum("kij,kj->ki", A, ts.wrist_pos[idx])
+    R = A @ ts.wrist_rot[idx]
+    f = lambda a: torch.tensor(np.ascontiguousarray(a), dtype=torch.float32)  # noqa: E731
+    grasp = codec.encode(f(t), f(R), f(ts.joints[idx]))
+    return f(cloud), f(normals), grasp
+
+
+def total_loss(losses: dict, config: CVAEConfig, kl_scale: float = 1.0) -> torch.Tensor:
+    return sum(config.weight(n) * losses[n] * (kl_scale if n == "kl" else 1.0) for n in LOSS_NAMES)
+
+
+def evaluate(model, hand_points, codec, ts: TrainingSet, config: CVAEConfig, seed: int, batch: int = 256) -> dict:
+    """Mean losses over ``ts`` (fixed point subsets and noise from ``seed``, no rotation)."""
+    rng = np.random.default_rng([seed, 7777])
+    g = torch.Generator().manual_seed(seed)
+    sums = dict.fromkeys(LOSS_NAMES, 0.0)
+    model.eval()
+    with torch.no_grad():
+        for s in range(0, len(ts), batch):
+            idx = np.arange(s, min(len(ts), s + batch))
+            cloud, normals, grasp = batch_tensors(ts, idx, codec, config.n_points, rng, -1.0)
+            noise = torch.randn(len(idx), config.latent, generator=g)
+            pred, mu, logvar = model(cloud, grasp, noise)
+            for n, v in cvae_losses(hand_points, codec, pred, grasp, mu, logvar, cloud, normals).items():
+                sums[n] += float(v) * len(idx)
+    model.train()
+    out = {n: v / len(ts) for n, v in sums.items()}
+    out["total"] = sum(config.weight(n) * out[n] for n in LOSS_NAMES)
+    return out
+
+
+def split_objects(ts: TrainingSet, val_fraction: float, seed: int) -> tuple[TrainingSet, TrainingSet]:
+    names = np.array(sorted(ts.objects.tolist()))
+    perm = np.random.default_rng([seed, 4242]).permutation(len(names))
+    n_val = max(1, int(round(val_fraction * len(names))))
+    val = set(names[perm[:n_val]].tolist())
+    return ts.subset_objects(sorted(set(names.tolist()) - val)), ts.subset_objects(sorted(val))
+
+
+def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, train: TrainConfig | None = None,
+               progress: bool = True, command: str | None = None) -> pathlib.Path:
+    """Train (or resume training) the CVAE of ``hand`` on ``dataset_dir``; returns the checkpoint path."""
+    config = config or CVAEConfig()
+    train = train or TrainConfig()
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(train.threads)
+    ds = GraspDataset(dataset_dir)
+    settings = {"cvae": config.to_dict(), "train": dataclasses.asdict(train), "dataset": str(dataset_dir),
+                "dataset_hash": dataset_hash(dataset_dir), "hand": hand.name}
+    settings_path = out / "settings.json"
+    if settings_path.is_file():
+        before = json.loads(settings_path.read_text())
+        if {k: v for k, v in before.items() if k != "train"} != {k: v for k, v in settings.items() if k != "train"} or \
+                {k: v for k, v in before["train"].items() if k != "epochs"} != {k: v for k, v in settings["train"].items() if k != "epochs"}:
+            raise InvalidConfig(f"{out}: holds a run with other settings ({settings_path}); use another --out")
+    from optigrasp.dataset import write_json_atomic
+
+    write_json_atomic(settings_path, settings)
+    ts_path = out / "trainset.npz"
+    if ts_path.is_file():
+        ts = TrainingSet.load(ts_path)
+    else:
+        log.info("building the training set from %s", dataset_dir)
+        ts = build_training_set(dataset_dir, hand.joint_names, seed=train.seed, fraction=train.fraction)
+        ts.save(ts_path)
+    train_set, val_set = split_objects(ts, train.val_fraction, train.seed)
+    codec = GraspCodec(hand.joint_lower, hand.joint_upper)
+    hand_points = HandPoints(hand)
+    torch.manual_seed(train.seed)
+    model = GraspCVAE(config, codec.size)
+    opt = torch.optim.Adam(model.parameters(), lr=train.lr)
+    steps_per_epoch = int(np.ceil(len(train_set) / train.batch_size))
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=train.epochs * steps_per_epoch, eta_min=train.lr / 20)
+    start = 0
+    state_path = out / "state.pt"
+    if state_path.is_file():
+        state = torch.load(state_path, map_location="cpu", weights_only=True)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        start = int(state["epoch"])
+        log.info("resuming after epoch %d", start)
+    log_path = out / "log.jsonl"
+    val = None
+    for epoch in range(start, train.epochs):
+        t0 = time.perf_counter()
+        rng = np.random.default_rng([train.seed, epoch])
+        g = torch.Generator().manual_seed(train.seed * 100003 + epoch)
+        order = rng.permutation(len(train_set))
+        sums = dict.fromkeys(LOSS_NAMES, 0.0)
+        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{train.epochs}", disable=not progress, leave=False)
+        for s in bar:
+            kl_scale = min(1.0, (epoch + s / steps_per_epoch) / train.kl_warmup_epochs) if train.kl_warmup_epochs else 1.0
+            idx = order[s * train.batch_size:(s + 1) * train.batch_size]
+            cloud, normals, grasp = batch_tensors(train_set, idx, codec, config.n_points, rng, train.augment_rad)
+            noise = torch.randn(len(idx), config.latent, generator=g)
+            pred, mu, logvar = model(cloud, grasp, noise)
+            losses = cvae_losses(hand_points, codec, pred, grasp, mu, logvar, cloud, normals)
+            loss = total_loss(losses, config, kl_scale)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            for n in LOSS_NAMES:
+                sums[n] += losses[n].item() * len(idx)
+            bar.set_postfix(loss=f"{float(loss):.3f}")
+        train_losses = {n: v / len(train_set) for n, v in sums.items()}
+        train_losses["total"] = sum(config.weight(n) * train_losses[n] for n in LOSS_NAMES)
+        val = evaluate(model, hand_points, codec, val_set, config, train.seed)
+        seconds = time.perf_counter() - t0
+        atomic_torch_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "epoch": epoch + 1}, state_path)
+        line = {"epoch": epoch + 1, "seconds": round(seconds, 2), "train": train_losses, "val": val}
+        with open(log_path, "a") as f:
+            f.write(json.dumps(line) + "\n")
+        msg = f"epoch {epoch + 1}/{train.epochs}: train {train_losses['total']:.4f}, val {val['total']:.4f} ({seconds:.0f} s)"
+        log.info(msg)
+        if progress:
+            tqdm.write(msg)
+    if val is None:
+        val = evaluate(model, hand_points, codec, val_set, config, train.seed)
+    sidecar = {
+        "kind": KIND, "hand": hand.name, "joint_names": list(hand.joint_names), "latent": config.latent,
+        "encoder": config.encoder, "config": config.to_dict(), "train": dataclasses.asdict(train),
+        "normalisation": {"frame": "canonical (centroid, principal axes, third-moment signs)", "translation_scale_m": 0.1,
+                          "rotation": "6-D (first two columns)", "joints": "[-1, 1] by the hand's limits"},
+        "dataset": str(dataset_dir), "dataset_hash": settings["dataset_hash"], "dataset_grasps": int(len(ts)),
+        "train_objects": int(len(train_set.objects)), "val_objects": int(len(val_set.objects)),
+        "final_val_losses": val, "command": command, "provenance": provenance(),
+    }
+    return save_checkpoint(out / f"{KIND}_{hand.name}.pt", model.state_dict(), sidecar)

@@ -1,0 +1,227 @@
+"""The learned grasp prior (CVAE): its frames, encoders, losses, training, checkpoints and sampling."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import zipfile
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from optigrasp import GraspSet
+from optigrasp.errors import InvalidCheckpoint, InvalidConfig, InvalidPointCloud
+from optigrasp.prior.checkpoint import load_checkpoint, save_checkpoint
+from optigrasp.prior.cvae import LOSS_NAMES, CVAEConfig, GraspCodec, GraspCVAE, HandPoints, cvae_losses
+from optigrasp.prior.data import TrainingSet, augment
+from optigrasp.prior.frames import canonical_frame, farthest_point_indices
+from optigrasp.prior.sampler import KIND, GraspPrior
+from optigrasp.prior.train import batch_tensors
+from optigrasp.rotations import quat_to_matrix, random_quat
+from tests.fixtures import JUDGE_CASES
+
+
+def blob_cloud(n=1500, seed=0):
+    """Surface samples of an asymmetric object (a stretched, sheared box with a knob)."""
+    box = trimesh.creation.box([0.09, 0.06, 0.04])
+    knob = trimesh.creation.icosphere(radius=0.02).apply_translation([0.04, 0.02, 0.015])
+    mesh = trimesh.util.concatenate([box, knob])
+    mesh.apply_transform(np.array([[1, 0.2, 0, 0], [0, 1, 0.1, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]]))
+    points, faces = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return np.asarray(points), np.asarray(mesh.face_normals[faces])
+
+
+def random_rigid(rng):
+    T = np.eye(4)
+    T[:3, :3] = quat_to_matrix(random_quat(rng))
+    T[:3, 3] = rng.uniform(-0.5, 0.5, 3)
+    return T
+
+
+@pytest.fixture(scope="module")
+def tiny_prior(tmp_path_factory):
+    """A prior of random weights, saved and loaded as a checkpoint (the shipped one is not needed)."""
+    from optigrasp.hands import load_hand
+
+    hand = load_hand("allegro")
+    torch.manual_seed(0)
+    config = CVAEConfig(width=64, object_features=64, n_points=256, n_basis=128)
+    model = GraspCVAE(config, GraspCodec(hand.joint_lower, hand.joint_upper).size)
+    path = tmp_path_factory.mktemp("ckpt") / f"{KIND}_allegro.pt"
+    save_checkpoint(path, model.state_dict(), {"kind": KIND, "hand": hand.name, "joint_names": list(hand.joint_names), "config": config.to_dict()})
+    return GraspPrior.load(hand, path)
+
+
+def test_hand_points_equal_the_foundation_kinematics(allegro, rng):
+    """The torch hand layer of the losses gives the numpy kinematics' contact points (≤ 1e-6 m)."""
+    points = HandPoints(allegro)
+    for _ in range(3):
+        t, q = rng.uniform(-0.2, 0.2, 3), random_quat(rng)
+        th = rng.uniform(allegro.joint_lower, allegro.joint_upper)
+        got = points(*(torch.tensor(x[None], dtype=torch.float64) for x in (t, quat_to_matrix(q), th)))[0].numpy()
+        np.testing.assert_allclose(got[: points.n_contact], allegro.contact_points(t, q, th), atol=1e-6)
+        poses = allegro.geom_poses(t, q, th)
+        want = np.concatenate([g.key_points @ T[:3, :3].T + T[:3, 3] for g, T in zip(allegro.geoms, poses)])
+        np.testing.assert_allclose(got[points.n_contact:], want, atol=1e-6)
+
+
+def test_the_canonical_frame_moves_with_the_cloud(rng):
+    p, _ = blob_cloud()
+    T = canonical_frame(p)
+    np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-12)
+    assert np.linalg.det(T[:3, :3]) > 0
+    for _ in range(3):
+        M = random_rigid(rng)
+        moved = p @ M[:3, :3].T + M[:3, 3]
+        np.testing.assert_allclose(canonical_frame(moved), M @ T, atol=1e-9)
+        np.testing.assert_array_equal(np.sort(farthest_point_indices(moved, 200)), np.sort(farthest_point_indices(p, 200)))
+
+
+@pytest.mark.parametrize("encoder", ["bps", "pointnet"])
+def test_the_object_encoder_ignores_the_order_of_the_points(encoder, rng):
+    torch.manual_seed(0)
+    model = GraspCVAE(CVAEConfig(encoder=encoder, width=32, object_features=32, n_basis=64), 25)
+    p = torch.tensor(blob_cloud(300)[0], dtype=torch.float32)[None]
+    a = model.object_encoder(p)
+    b = model.object_encoder(p[:, torch.tensor(rng.permutation(300))])
+    torch.testing.assert_close(a, b, atol=1e-6, rtol=0)
+
+
+def tiny_set(hand, rng, k=24):
+    """A TrainingSet of sphere wraps (the DexGraspBench reference grasps) in canonical frames."""
+    g = GraspSet.load(JUDGE_CASES / "allegro_sphere.npz")
+    mesh = trimesh.load(JUDGE_CASES / "sphere6cm.obj", force="mesh")
+    points, faces = trimesh.sample.sample_surface(mesh, 512, seed=0)
+    T = canonical_frame(points)
+    R, c = T[:3, :3], T[:3, 3]
+    idx = np.arange(k) % len(g)
+    return TrainingSet(
+        np.array(["sphere"]), ((points - c) @ R)[None].astype(np.float32), (mesh.face_normals[faces] @ R)[None].astype(np.float32),
+        np.zeros(k, dtype=int), (g.wrist_pos[idx] - c) @ R, R.T @ quat_to_matrix(g.wrist_quat[idx]), g.joints[idx],
+    )
+
+
+@pytest.mark.parametrize("name", LOSS_NAMES)
+def test_a_training_step_on_a_loss_lowers_it(allegro, rng, name):
+    ts = tiny_set(allegro, rng)
+    codec = GraspCodec(allegro.joint_lower, allegro.joint_upper)
+    points = HandPoints(allegro)
+    torch.manual_seed(1)
+    config = CVAEConfig(width=64, object_features=64, n_points=256, n_basis=128)
+    model = GraspCVAE(config, codec.size)
+    cloud, normals, grasp = batch_tensors(ts, np.arange(len(ts)), codec, 256, np.random.default_rng(0), 0.2)
+    noise = torch.randn(len(ts), config.latent, generator=torch.Generator().manual_seed(0))
+    opt = torch.optim.SGD(model.parameters(), lr=1e-3)
+
+    def loss():
+        pred, mu, logvar = model(cloud, grasp, noise)
+        return cvae_losses(points, codec, pred, grasp, mu, logvar, cloud, normals)[name]
+
+    before = loss()
+    if name == "penetration" and before.item() == 0:
+        pytest.skip("no hand point inside the object at these weights")
+    opt.zero_grad()
+    before.backward()
+    opt.step()
+    assert loss().item() < before.item()
+
+
+def test_augmentation_rotates_cloud_and_grasp_together(allegro, rng):
+    """The hand's contact points keep their distances to the cloud under the augmentation."""
+    ts = tiny_set(allegro, rng, k=4)
+    codec = GraspCodec(allegro.joint_lower, allegro.joint_upper)
+    points = HandPoints(allegro)
+    plain = batch_tensors(ts, np.arange(4), codec, 512, np.random.default_rng(3), -1.0)
+    rotated = batch_tensors(ts, np.arange(4), codec, 512, np.random.default_rng(3), 0.25)
+    d = []
+    for cloud, _, grasp in (plain, rotated):
+        t, R, _, th = codec.decode(grasp)
+        H = points(t, R, th)[:, : points.n_contact]
+        d.append(torch.cdist(H, cloud).min(dim=2).values)
+    torch.testing.assert_close(d[0], d[1], atol=1e-5, rtol=0)
+    R = augment(np.random.default_rng(0), 50)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-9)
+
+
+def test_sampling_is_deterministic_for_a_seed(tiny_prior):
+    p, _ = blob_cloud()
+    a = tiny_prior.sample(p, 16, seed=3)
+    b = tiny_prior.sample(p, 16, seed=3)
+    c = tiny_prior.sample(p, 16, seed=4)
+    np.testing.assert_array_equal(a.wrist_pos, b.wrist_pos)
+    np.testing.assert_array_equal(a.joints, b.joints)
+    assert not np.allclose(a.wrist_pos, c.wrist_pos)
+    assert len(a) == 16 and a.hand == "allegro" and a.meta["producer"] == "cvae"
+    hand = tiny_prior.hand
+    assert np.all(a.joints >= hand.joint_lower) and np.all(a.joints <= hand.joint_upper)
+    np.testing.assert_allclose(a.squeeze_joints, hand.squeeze_joints(a.joints))
+
+
+def test_a_moved_cloud_gives_moved_grasps(tiny_prior, rng):
+    """The canonical frame makes the prior exactly equivariant: the same grasps, moved with the cloud."""
+    p, _ = blob_cloud()
+    a = tiny_prior.sample(p, 8, seed=0)
+    M = random_rigid(rng)
+    shuffled = rng.permutation(len(p))
+    b = tiny_prior.sample((p @ M[:3, :3].T + M[:3, 3])[shuffled], 8, seed=0)
+    np.testing.assert_allclose(b.wrist_pos, a.wrist_pos @ M[:3, :3].T + M[:3, 3], atol=1e-5)
+    np.testing.assert_allclose(quat_to_matrix(b.wrist_quat), M[:3, :3] @ quat_to_matrix(a.wrist_quat), atol=1e-5)
+    np.testing.assert_allclose(b.joints, a.joints, atol=1e-5)
+
+
+def test_bad_inputs_are_refused(tiny_prior):
+    p, _ = blob_cloud()
+    with pytest.raises(InvalidPointCloud, match="millimetres"):
+        tiny_prior.sample(p * 1000, 4)
+    with pytest.raises(InvalidPointCloud, match="at least 64"):
+        tiny_prior.sample(p[:10], 4)
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(InvalidConfig, match="num_grasps"):
+            tiny_prior.sample(p, bad)
+
+
+def test_checkpoints_of_another_hand_or_joint_order_are_refused(tiny_prior, tmp_path):
+    from optigrasp.hands import load_hand
+
+    state = tiny_prior.model.state_dict()
+    hand = tiny_prior.hand
+    sidecar = dict(tiny_prior.sidecar)
+    save_checkpoint(tmp_path / "leap.pt", state, {**sidecar, "hand": "leap"})
+    with pytest.raises(InvalidCheckpoint, match="made for hand 'leap', not 'allegro'"):
+        GraspPrior.load(hand, tmp_path / "leap.pt")
+    names = list(hand.joint_names)
+    save_checkpoint(tmp_path / "order.pt", state, {**sidecar, "joint_names": names[1:] + names[:1]})
+    with pytest.raises(InvalidCheckpoint, match="joint order"):
+        GraspPrior.load(hand, tmp_path / "order.pt")
+    with pytest.raises(InvalidCheckpoint, match="made for hand 'allegro', not 'leap'"):
+        GraspPrior.load(load_hand("leap"), tmp_path / "order.pt")
+    save_checkpoint(tmp_path / "refine.pt", state, {**sidecar, "kind": "refine"})
+    with pytest.raises(InvalidCheckpoint, match="not a 'cvae' one"):
+        GraspPrior.load(hand, tmp_path / "refine.pt")
+    with pytest.raises(InvalidCheckpoint, match="needs both"):
+        GraspPrior.load(hand, tmp_path / "missing.pt")
+
+
+def test_checkpoints_hold_tensors_only(tiny_prior, tmp_path):
+    """No pickle of objects: the state dict loads with weights_only=True, and the sidecar is JSON."""
+    path = save_checkpoint(tmp_path / "c.pt", tiny_prior.model.state_dict(), tiny_prior.sidecar)
+    state = torch.load(path, weights_only=True)
+    assert all(isinstance(v, torch.Tensor) for v in state.values())
+    json.loads(path.with_suffix(".json").read_text())
+    state, sidecar = load_checkpoint(path, KIND, tiny_prior.hand)
+    assert sidecar["hand"] == "allegro"
+    with zipfile.ZipFile(path) as z:
+        pickled = [n for n in z.namelist() if n.endswith(".pkl")]
+        assert len(pickled) == 1  # torch's own index of the tensors, read by the weights-only loader
+
+
+def test_bad_configs_are_refused():
+    with pytest.raises(InvalidConfig, match="encoder"):
+        CVAEConfig(encoder="transformer")
+    with pytest.raises(InvalidConfig, match="unknown loss weights"):
+        CVAEConfig(weights=(("style", 1.0),))
+    with pytest.raises(InvalidConfig, match="latent"):
+        CVAEConfig(latent=0)
+    assert dataclasses.replace(CVAEConfig(), latent=8).latent == 8
