@@ -19,6 +19,13 @@ _LAZY = {
     "HandModel": "optigrasp.hands",
     "DEFAULT_HAND": "optigrasp.hands",
     "GraspSet": "optigrasp.grasps",
+    "plan_grasp": "optigrasp.planner",
+    "PlanConfig": "optigrasp.planner",
+    "load_object": "optigrasp.objects",
+    "ObjectGeometry": "optigrasp.geometry",
+    "PointCloud": "optigrasp.cloud",
+    "refine": "optigrasp.solvers.refine",
+    "judge": "optigrasp.evaluation.judge",
 }
 
 __all__ = sorted([*_errors, *_LAZY, "__version__"])

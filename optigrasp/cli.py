@@ -299,6 +299,44 @@ def _cmd_dataset(args) -> int:
     return 0
 
 
+def _cmd_plan(args) -> int:
+    import numpy as np
+
+    from optigrasp.planner import plan_grasp
+
+    view = "partial" if args.partial else "complete" if args.complete else "auto"
+    say = None if args.json else (lambda line: print(f"optigrasp plan: {line}", file=sys.stderr, flush=True))
+    grasps = plan_grasp(args.input, hand=args.hand, num_grasps=args.num, view=view, prior=args.prior,
+                        refine=args.refine, verify=None if args.no_verify else "mujoco", seed=args.seed,
+                        time_budget_s=args.time_budget, workers=args.workers, progress=say)
+    src = pathlib.Path(args.input)
+    path = grasps.save(args.out or src.with_name(f"{src.stem}.grasps.npz"))
+    if args.render:
+        from optigrasp.cloud_io import read_cloud
+        from optigrasp.evaluation.render import RenderConfig, render_grasp, save_png, tile_images
+        from optigrasp.geometry import ObjectGeometry
+        from optigrasp.hands import load_hand
+
+        obj = ObjectGeometry.from_cloud(read_cloud(args.input, seed=args.seed))
+        n = min(len(grasps), 4)
+        if n:
+            images = [render_grasp(load_hand(args.hand), obj, grasps, i, RenderConfig(width=400, height=300)) for i in range(n)]
+            save_png(tile_images(images, columns=min(n, 2)), args.render)
+    meta = grasps.meta
+    if args.json:
+        print(json.dumps({"output": str(path), "status": grasps.status.tolist(), "score": grasps.score.tolist(),
+                          "seconds": meta["seconds"], "view": meta["view"], "render": args.render}))
+        return 0
+    print(f"{len(grasps)} grasps of {meta['hand']} ({meta['view']['decided']} view, prior {meta['prior']}, refine {meta['refine']}, "
+          f"verify {meta['verify']}) in {meta['seconds']['total']:.2f} s")
+    print(f"{'#':>3} {'status':>24} {'grip':>6}  wrist position (m)")
+    for i in range(len(grasps)):
+        print(f"{i:3d} {grasps.status[i]:>24} {-grasps.score[i]:6.3f}  {np.array2string(grasps.wrist_pos[i], precision=3)}")
+    print("seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in meta["seconds"].items()))
+    print(f"grasps: {path}" + (f"; picture: {args.render}" if args.render else ""))
+    return 0
+
+
 def _cmd_train(args) -> int:
     import shlex
 
@@ -397,6 +435,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_dataset)
 
+    p = sub.add_parser("plan", help="plan grasps for a point cloud (file: .npy, .ply, .pcd, .xyz, or a mesh's surface)")
+    p.add_argument("input", help="the cloud file, in metres")
+    p.add_argument("--hand", default="allegro")
+    p.add_argument("--num", type=_positive_int, default=8, help="grasps to return (default 8)")
+    p.add_argument("--out", help="grasp file to write (default: INPUT.grasps.npz beside the input)")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--partial", action="store_true", help="the cloud is a single view")
+    group.add_argument("--complete", action="store_true", help="the cloud covers the whole object")
+    p.add_argument("--prior", choices=["cvae", "sampling"], default="cvae")
+    p.add_argument("--refine", choices=["nlp", "none"], default="nlp")
+    p.add_argument("--no-verify", action="store_true", help="skip the MuJoCo check of each grasp")
+    p.add_argument("--time-budget", type=_positive_float, help="seconds after which no new candidates are started")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=_positive_int, default=1)
+    p.add_argument("--render", metavar="PNG", help="also write a picture of the best grasps on the cloud's geometry")
+    p.add_argument("--json", action="store_true", help="print one JSON line (no progress)")
+    p.set_defaults(func=_cmd_plan)
+
     p = sub.add_parser("train", help="train a learned part (the grasp CVAE); resumable")
     p.add_argument("what", choices=["cvae"])
     p.add_argument("--hand", default="allegro")
@@ -412,6 +468,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=_positive_int, default=2)
     p.set_defaults(func=_cmd_train)
     return parser
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, not {text}")
+    return value
 
 
 def _positive_int(text: str) -> int:

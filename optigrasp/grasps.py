@@ -167,6 +167,19 @@ class GraspSet:
             fields[name] = np.atleast_1d(fields[name][index]).reshape((-1,) + fields[name].shape[1:])
         return GraspSet(**fields)
 
+    def transformed(self, T) -> "GraspSet":
+        """The same grasps with the object (cloud) frame moved by ``T`` (4×4 rigid): wrist poses
+        of grasp and pregrasp become ``T · pose``; joints unchanged."""
+        from optigrasp.rotations import matrix_to_quat, quat_to_matrix
+
+        T = np.asarray(T, dtype=float)
+        R, c = T[:3, :3], T[:3, 3]
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for pos, quat in (("wrist_pos", "wrist_quat"), ("pregrasp_wrist_pos", "pregrasp_wrist_quat")):
+            fields[pos] = fields[pos] @ R.T + c
+            fields[quat] = matrix_to_quat(R @ quat_to_matrix(fields[quat])).reshape(-1, 4)
+        return GraspSet(**fields)
+
     @classmethod
     def concatenate(cls, sets: list["GraspSet"], meta: dict | None = None) -> "GraspSet":
         """One set of the grasps of ``sets`` (same hand and joints), in order."""

@@ -16,7 +16,9 @@ import numpy as np
 
 from optigrasp.errors import InvalidConfig, InvalidMesh
 
-__all__ = ["CameraConfig", "PartialView", "partial_view"]
+__all__ = ["CameraConfig", "PartialView", "partial_view", "single_view_score", "SINGLE_VIEW_THRESHOLD"]
+
+SINGLE_VIEW_THRESHOLD = 0.75  # a cloud of which more is visible from one viewpoint is taken for a single view
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,3 +131,39 @@ def partial_view(mesh, seed: int, config: CameraConfig | None = None) -> Partial
     normals_cam = normal.reshape(-1, 3)[hit] @ T_cam[:3, :3]
     centroid = points_cam.mean(axis=0)
     return PartialView(points=points_cam - centroid, normals=normals_cam, camera_pose=T_cam, centroid=centroid)
+
+
+def _fibonacci_directions(n: int) -> np.ndarray:
+    i = np.arange(n) + 0.5
+    polar, azimuth = np.arccos(1 - 2 * i / n), np.pi * (1 + 5**0.5) * i
+    return np.stack([np.cos(azimuth) * np.sin(polar), np.sin(azimuth) * np.sin(polar), np.cos(polar)], axis=1)
+
+
+def single_view_score(points, n_directions: int = 32, max_points: int = 1024) -> tuple[float, np.ndarray]:
+    """(largest share of the points visible from one viewpoint, the direction of that viewpoint).
+
+    Visibility by hidden point removal (Katz, Tal and Basri 2007: spherical flipping about the
+    viewpoint, then the convex hull) from ``n_directions`` viewpoints around the cloud, four
+    radii out. A single depth view is nearly all visible from its camera (measured on views of
+    the validation objects: 0.73–1.0, median 0.99); a complete surface shows about half of
+    itself to any viewpoint (0.42–0.57, one thin-walled bowl 0.90). Every ``len/max_points``-th
+    point is used, so the score does not depend on a random draw.
+    """
+    from scipy.spatial import ConvexHull
+
+    p = np.asarray(points, dtype=float)
+    p = p[:: max(1, int(np.ceil(len(p) / max_points)))]
+    q = p - p.mean(axis=0)
+    reach = float(np.linalg.norm(q, axis=1).max())
+    best, best_dir = 0.0, np.zeros(3)
+    for d in _fibonacci_directions(n_directions):
+        v = q - 4 * reach * d
+        r = np.linalg.norm(v, axis=1)
+        radius = 10**2.5 * r.max()
+        flipped = v + 2 * (radius - r)[:, None] * v / r[:, None]
+        hull = ConvexHull(np.vstack([flipped, np.zeros(3)]))
+        visible = np.unique(hull.vertices)
+        share = float(np.count_nonzero(visible < len(p)) / len(p))
+        if share > best:
+            best, best_dir = share, d
+    return best, best_dir

@@ -12,6 +12,8 @@ hand's pregrasp and squeeze postures.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 
@@ -23,7 +25,7 @@ from optigrasp.prior.cvae import CVAEConfig, GraspCodec, GraspCVAE
 from optigrasp.prior.frames import canonical_frame, farthest_point_indices
 from optigrasp.rotations import matrix_to_quat
 
-__all__ = ["GraspPrior", "KIND"]
+__all__ = ["GraspPrior", "KIND", "shipped_prior"]
 
 KIND = "cvae"
 
@@ -77,3 +79,15 @@ class GraspPrior:
         joints = self.hand.clip_joints(joints.double().numpy())
         info = {"producer": "cvae", "seed": int(seed), "checkpoint": {k: self.sidecar.get(k) for k in ("dataset_hash", "commit", "config")}}
         return GraspSet.from_grasps(self.hand, wrist_pos, matrix_to_quat(wrist_rot), joints, meta={**info, **(meta or {})})
+
+
+@functools.lru_cache(maxsize=4)
+def _shipped(hand_name: str, xml_path: str) -> GraspPrior:
+    from optigrasp.hands import load_hand
+
+    return GraspPrior.load(load_hand(hand_name))
+
+
+def shipped_prior(hand) -> GraspPrior:
+    """The shipped prior of ``hand`` (a HandModel), loaded once per process."""
+    return _shipped(hand.name, str(hand.xml_path))

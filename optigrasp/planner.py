@@ -1,0 +1,265 @@
+"""``plan_grasp(cloud)``: the planner's front door.
+
+    grasps = optigrasp.plan_grasp(cloud)          # (N, 3) array or a cloud/mesh file, metres
+    grasps.status                                 # "verified" first, then what failed and why
+
+The stages, each timed (``grasps.meta["seconds"]``):
+
+1. **input**: the cloud is read (:func:`optigrasp.cloud_io.read_cloud` for a file) and validated
+   (:class:`~optigrasp.cloud.PointCloud`);
+2. **view**: ``view="auto"`` scores how much of the cloud one viewpoint sees
+   (:func:`optigrasp.views.single_view_score`) and calls it a single view above
+   ``SINGLE_VIEW_THRESHOLD``. Point completion is not built yet: a single view is planned on as it
+   is (the geometry holds only the visible surface, made solid behind it), and ``meta["view"]``
+   says so; ``view="complete"`` on such a cloud asks for the completion that is missing and is
+   refused;
+3. **geometry**: :meth:`ObjectGeometry.from_cloud` (surface normals, convex pieces);
+4. **prior**: ``candidates`` × ``num_grasps`` coarse grasps from the CVAE (``prior="cvae"``,
+   :class:`optigrasp.prior.GraspPrior`) or the sampling baseline (``prior="sampling"``);
+5. **refine**: the NLP (``refine="nlp"``) or nothing (``"none"``);
+6. **verify**: each refined grasp replayed in MuJoCo against the cloud's geometry
+   (``verify="mujoco"``, the fc protocol), or not (``verify=None``).
+
+Candidates go through refine and verify in chunks of ``num_grasps``, best prior samples first,
+until ``num_grasps`` distinct grasps are verified, the candidates run out, or ``time_budget_s``
+has passed (the chunk under way finishes). The grasps returned are ranked: verified first, then
+refinement status ok, then by grip residual (``score`` = −grip residual); a grasp whose wrist
+lies within ``duplicate_m`` and ``duplicate_deg`` of a better one is dropped. Status of each:
+``verified`` (passed the judge), ``failed_<reason>`` (the judge's reason: ``dropped``,
+``initial_penetration``, ``unstable``), or the refinement's status (``penetration``,
+``no_contact``, ``solver_failed``: such grasps are not replayed, as they rank below every ok
+one; without verification also ``ok``; ``unrefined`` with neither).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import time
+
+import numpy as np
+
+from optigrasp.checks import check_workers
+from optigrasp.cloud import PointCloud
+from optigrasp.errors import InvalidConfig, InvalidPointCloud
+
+__all__ = ["plan_grasp", "PlanConfig", "PRIORS", "REFINERS", "VIEWS"]
+
+PRIORS = ("cvae", "sampling")
+REFINERS = ("nlp", "none")
+VIEWS = ("auto", "complete", "partial")
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanConfig:
+    """Settings of :func:`plan_grasp` beyond its arguments.
+
+    Attributes:
+        candidates: prior samples drawn per grasp asked for.
+        sampling_attempts: annotation attempts per grasp asked for (``prior="sampling"``).
+        duplicate_m, duplicate_deg: a grasp whose wrist is within both of a better one's is a duplicate.
+    """
+
+    candidates: int = 4
+    sampling_attempts: int = 40
+    duplicate_m: float = 0.01
+    duplicate_deg: float = 15.0
+
+    def __post_init__(self):
+        for name in ("candidates", "sampling_attempts"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise InvalidConfig(f"{name} must be a whole number, at least 1; got {v!r}")
+        if not (self.duplicate_m >= 0 and self.duplicate_deg >= 0):
+            raise InvalidConfig("duplicate_m and duplicate_deg must be >= 0")
+
+
+def _choice(name: str, value, choices) -> None:
+    if value not in choices:
+        raise InvalidConfig(f"{name} must be one of {', '.join(repr(c) for c in choices)}; got {value!r}")
+
+
+def _points(cloud, seed: int) -> np.ndarray:
+    if isinstance(cloud, (str, pathlib.Path)):
+        from optigrasp.cloud_io import read_cloud
+
+        return read_cloud(cloud, seed=seed)
+    if isinstance(cloud, PointCloud):
+        return cloud.points
+    return cloud
+
+
+def _angle_deg(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+    return np.degrees(2 * np.arccos(np.clip(np.abs(qb @ qa), 0.0, 1.0)))
+
+
+def _distinct(order: np.ndarray, wrist_pos: np.ndarray, wrist_quat: np.ndarray, config: PlanConfig) -> list[int]:
+    kept: list[int] = []
+    for i in order:
+        if kept:
+            close = np.linalg.norm(wrist_pos[kept] - wrist_pos[i], axis=1) <= config.duplicate_m
+            same = close & (_angle_deg(wrist_quat[i], wrist_quat[kept]) <= config.duplicate_deg)
+            if same.any():
+                continue
+        kept.append(int(i))
+    return kept
+
+
+def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto", prior: str = "cvae", refine: str = "nlp",
+               verify: str | None = "mujoco", seed: int = 0, time_budget_s: float | None = None, workers: int = 1,
+               config: PlanConfig | None = None, progress=None):
+    """Grasps of ``hand`` for the object seen as ``cloud``, in the cloud's frame (a GraspSet).
+
+    Args:
+        cloud: (N, 3) points in metres, a :class:`PointCloud`, or a file (.npy, .ply, .pcd, .xyz;
+            a mesh file gives surface samples).
+        hand: a hand name or a HandModel.
+        num_grasps: how many grasps to return (fewer if fewer distinct ones were found).
+        view: ``auto`` (decide), ``partial`` (a single view), ``complete``.
+        prior: ``cvae`` or ``sampling``.
+        refine: ``nlp`` or ``none``.
+        verify: ``mujoco`` or None.
+        seed: the one source of randomness (prior samples, sampler, mesh-file samples).
+        time_budget_s: stop starting new chunks after this many seconds (None: no limit).
+        workers: processes for refinement and verification.
+        config: :class:`PlanConfig`.
+        progress: a callable taking one line of text per stage (e.g. ``print`` to stderr), or None.
+
+    Raises:
+        InvalidPointCloud, UnknownHand, InvalidConfig, InvalidCheckpoint (no prior for the hand).
+    """
+    t_start = time.perf_counter()
+    config = config or PlanConfig()
+    if isinstance(num_grasps, bool) or not isinstance(num_grasps, (int, np.integer)) or num_grasps < 1:
+        raise InvalidConfig(f"num_grasps must be a whole number, at least 1; got {num_grasps!r}")
+    _choice("view", view, VIEWS)
+    _choice("prior", prior, PRIORS)
+    if refine == "learned":
+        raise InvalidConfig("refine='learned' (the learned refinement network) is not built yet; use 'nlp' or 'none'")
+    _choice("refine", refine, REFINERS)
+    _choice("verify", verify, ("mujoco", None))
+    if time_budget_s is not None and not (isinstance(time_budget_s, (int, float)) and time_budget_s > 0):
+        raise InvalidConfig(f"time_budget_s must be a positive number of seconds or None; got {time_budget_s!r}")
+    check_workers(workers)
+    say = progress or (lambda line: None)
+    seconds: dict[str, float] = {}
+
+    def lap(stage: str, t0: float) -> None:
+        seconds[stage] = seconds.get(stage, 0.0) + time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    from optigrasp.hands import load_hand
+
+    hand = load_hand(hand) if isinstance(hand, str) else hand
+    points = PointCloud(_points(cloud, seed)).points
+    lap("input", t0)
+
+    t0 = time.perf_counter()
+    from optigrasp.views import SINGLE_VIEW_THRESHOLD, single_view_score
+
+    score, direction = single_view_score(points)
+    single = score >= SINGLE_VIEW_THRESHOLD
+    if view == "complete" and single:
+        raise InvalidPointCloud(
+            f"the cloud looks like a single view ({100 * score:.0f} % of it visible from one viewpoint) and point completion "
+            "is not built yet; pass view='partial' to plan on the visible surface"
+        )
+    decided = view if view != "auto" else ("partial" if single else "complete")
+    view_info = {"asked": view, "decided": decided, "single_view_score": score, "completed": False}
+    lap("view", t0)
+    say(f"view: {decided} ({100 * score:.0f} % visible from one viewpoint)")
+
+    t0 = time.perf_counter()
+    from optigrasp.geometry import ObjectGeometry
+
+    geometry = ObjectGeometry.from_cloud(points)
+    lap("geometry", t0)
+    say(f"geometry: {len(geometry.pieces)} convex pieces")
+
+    t0 = time.perf_counter()
+    n_candidates = config.candidates * int(num_grasps)
+    if prior == "cvae":
+        from optigrasp.prior.sampler import shipped_prior
+
+        candidates = shipped_prior(hand).sample(points, n_candidates, seed=seed)
+    else:
+        from optigrasp.evaluation.datagen import sample_grasps
+
+        candidates, _ = sample_grasps(hand, geometry, n_candidates, config.sampling_attempts * int(num_grasps), seed=seed)
+    lap("prior", t0)
+    say(f"prior: {len(candidates)} candidates ({prior})")
+
+    from optigrasp.grasps import GraspSet
+
+    chunks, done, verified = [], 0, 0
+    rows = {"status": [], "grip": [], "passed": [], "refined_ok": []}
+    iterations = []
+    while done < len(candidates):
+        if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s and chunks:
+            break
+        chunk = candidates.subset(np.arange(done, min(len(candidates), done + int(num_grasps))))
+        done += len(chunk)
+        t0 = time.perf_counter()
+        if refine == "nlp":
+            from optigrasp.solvers.refine import refine as run_refine
+
+            result = run_refine(hand, geometry, chunk, workers=workers)
+            grasps, status, grip = result.grasps, result.status.tolist(), result.grip_residual
+            iterations.extend(result.inner_iterations.tolist())
+        else:
+            grasps, status, grip = chunk, ["unrefined"] * len(chunk), np.full(len(chunk), np.nan)
+        lap("refine", t0)
+        t0 = time.perf_counter()
+        if verify == "mujoco":
+            from optigrasp.evaluation.judge import judge
+
+            # only grasps the refinement calls ok are replayed: the others (penetrating, in touch
+            # with nothing, unsolved) rank below every ok grasp whatever the judge would say
+            check = np.array([s in ("ok", "unrefined") for s in status])
+            passed, shown = [False] * len(grasps), list(status)
+            if check.any():
+                verdict = judge(hand, geometry, grasps.subset(np.flatnonzero(check)), workers=workers)
+                for i, ok, why in zip(np.flatnonzero(check), verdict.success.tolist(), verdict.failure.tolist()):
+                    passed[i], shown[i] = ok, "verified" if ok else f"failed_{why}"
+        else:
+            passed, shown = [False] * len(grasps), status
+        lap("verify", t0)
+        chunks.append(grasps)
+        rows["status"].extend(shown)
+        rows["grip"].extend(np.asarray(grip, dtype=float).tolist())
+        rows["passed"].extend(passed)
+        rows["refined_ok"].extend([s == "ok" for s in status])
+        all_grasps = GraspSet.concatenate(chunks, meta={})
+        verified = len(_distinct(np.flatnonzero(rows["passed"]), all_grasps.wrist_pos, all_grasps.wrist_quat, config))
+        say(f"refined and verified {done}/{len(candidates)} candidates: {verified} distinct verified")
+        if verify == "mujoco" and verified >= num_grasps:
+            break
+        if verify is None and done >= num_grasps:
+            break
+
+    t0 = time.perf_counter()
+    if chunks:
+        all_grasps = GraspSet.concatenate(chunks, meta={})
+        grip = np.array(rows["grip"])
+        key_grip = np.where(np.isfinite(grip), grip, np.inf)
+        order = np.lexsort((key_grip, ~np.array(rows["refined_ok"]), ~np.array(rows["passed"])))
+        keep = _distinct(order, all_grasps.wrist_pos, all_grasps.wrist_quat, config)[: int(num_grasps)]
+        status = np.array(rows["status"], dtype=str)[keep] if keep else np.zeros(0, dtype=str)
+        out = all_grasps.subset(np.array(keep, dtype=int))
+        out = dataclasses.replace(out, score=-grip[keep], status=status)
+    else:  # the prior gave nothing (the sampler may accept no attempt)
+        out = candidates
+    lap("rank", t0)
+    from optigrasp.provenance import provenance
+
+    total = time.perf_counter() - t_start
+    meta = {
+        "producer": "plan_grasp", "hand": hand.name, "seed": int(seed), "num_grasps": int(num_grasps),
+        "prior": prior, "refine": refine, "verify": verify, "workers": int(workers), "time_budget_s": time_budget_s,
+        "view": view_info, "config": dataclasses.asdict(config), "seconds": {**seconds, "total": total},
+        "candidates": int(len(candidates)), "candidates_processed": int(done), "verified_distinct": int(verified),
+        "ipopt_iterations_mean": float(np.mean(iterations)) if iterations else None,
+        "cloud_points": int(len(points)), "provenance": provenance(),
+    }
+    say(f"returned {len(out)} grasps in {total:.2f} s")
+    return dataclasses.replace(out, meta=meta)

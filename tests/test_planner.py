@@ -1,0 +1,157 @@
+"""plan_grasp(cloud): the front door, its inputs and its command."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import trimesh
+
+import optigrasp
+from optigrasp.cloud_io import read_cloud
+from optigrasp.errors import InvalidCheckpoint, InvalidConfig, InvalidPointCloud, UnknownHand
+from optigrasp.rotations import quat_to_matrix, random_quat
+
+
+@pytest.fixture(scope="module")
+def box_cloud():
+    from optigrasp.objects import object_path
+
+    mesh = trimesh.load(object_path("box_v00"), force="mesh")
+    points, _ = trimesh.sample.sample_surface(mesh, 2048, seed=0)
+    return np.asarray(points)
+
+
+def run(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "optigrasp.cli", *args], capture_output=True, text=True,
+                          env={**os.environ, "MUJOCO_GL": "egl"}, **kw)
+
+
+@pytest.mark.slow
+def test_planned_grasps_pass_the_judge_on_the_true_mesh(box_cloud):
+    from optigrasp.objects import load_object
+
+    grasps = optigrasp.plan_grasp(box_cloud, num_grasps=2, seed=0)
+    assert len(grasps) == 2 and grasps.hand == "allegro"
+    assert grasps.status[0] == "verified"
+    meta = grasps.meta
+    assert meta["view"]["decided"] == "complete" and meta["prior"] == "cvae"
+    assert set(meta["seconds"]) >= {"input", "view", "geometry", "prior", "refine", "verify", "total"}
+    verdict = optigrasp.judge(optigrasp.load_hand("allegro"), load_object("box_v00"), grasps.subset(grasps.status == "verified"))
+    assert verdict.success.mean() >= 0.5
+    assert np.all(grasps.score[:-1] >= grasps.score[1:]) or grasps.status[-1] != "verified"
+
+
+def test_a_moved_cloud_gives_moved_grasps(box_cloud, rng):
+    R = quat_to_matrix(random_quat(rng))
+    c = rng.uniform(-0.5, 0.5, 3)
+    shuffled = rng.permutation(len(box_cloud))
+    a = optigrasp.plan_grasp(box_cloud, num_grasps=4, refine="none", verify=None, seed=2)
+    b = optigrasp.plan_grasp((box_cloud @ R.T + c)[shuffled], num_grasps=4, refine="none", verify=None, seed=2)
+    np.testing.assert_allclose(b.wrist_pos, a.wrist_pos @ R.T + c, atol=1e-6)
+    np.testing.assert_allclose(quat_to_matrix(b.wrist_quat), R @ quat_to_matrix(a.wrist_quat), atol=1e-6)
+    np.testing.assert_allclose(b.joints, a.joints, atol=1e-6)
+    assert list(a.status) == ["unrefined"] * 4
+
+
+def test_same_seed_same_grasps(box_cloud):
+    a = optigrasp.plan_grasp(box_cloud, num_grasps=2, verify=None, seed=5)
+    b = optigrasp.plan_grasp(box_cloud, num_grasps=2, verify=None, seed=5)
+    np.testing.assert_array_equal(a.wrist_pos, b.wrist_pos)
+    np.testing.assert_array_equal(a.joints, b.joints)
+    assert list(a.status) == list(b.status)
+
+
+def test_the_time_budget_is_honoured(box_cloud):
+    """With a budget, no chunk of candidates starts after it has passed."""
+    t0 = time.perf_counter()
+    grasps = optigrasp.plan_grasp(box_cloud, num_grasps=2, seed=0, time_budget_s=0.01, config=optigrasp.PlanConfig(candidates=20))
+    assert grasps.meta["candidates_processed"] == 2 < grasps.meta["candidates"] == 40
+    assert len(grasps) <= 2 and time.perf_counter() - t0 < 60
+
+
+def test_a_single_view_is_recognised(box_cloud):
+    from optigrasp.objects import object_path
+    from optigrasp.views import partial_view
+
+    view = partial_view(trimesh.load(object_path("box_v00"), force="mesh"), seed=1)
+    grasps = optigrasp.plan_grasp(view.points, num_grasps=1, refine="none", verify=None)
+    assert grasps.meta["view"]["decided"] == "partial" and not grasps.meta["view"]["completed"]
+    with pytest.raises(InvalidPointCloud, match="single view.*completion is not built"):
+        optigrasp.plan_grasp(view.points, view="complete")
+
+
+@pytest.mark.parametrize("cloud,error,match", [
+    (np.zeros((100, 2)), InvalidPointCloud, r"shape \(N, 3\)"),
+    (np.full((100, 3), np.nan), InvalidPointCloud, "NaN"),
+    (np.random.default_rng(0).normal(size=(20, 3)) * 0.05, InvalidPointCloud, "at least 64"),
+    (np.random.default_rng(0).normal(size=(500, 3)) * 50.0, InvalidPointCloud, "millimetres"),
+    ("no/such/file.ply", InvalidPointCloud, "no such file"),
+    ("cloud.las", InvalidPointCloud, "unknown file type"),
+])
+def test_bad_clouds_are_refused(cloud, error, match):
+    with pytest.raises(error, match=match):
+        optigrasp.plan_grasp(cloud)
+
+
+def test_bad_arguments_are_refused(box_cloud):
+    with pytest.raises(UnknownHand, match="known hands"):
+        optigrasp.plan_grasp(box_cloud, hand="barrett")
+    with pytest.raises(InvalidCheckpoint, match="no shipped cvae checkpoint for hand 'shadow'"):
+        optigrasp.plan_grasp(box_cloud, hand="shadow")
+    for kw, match in ((dict(num_grasps=0), "num_grasps"), (dict(view="side"), "view"), (dict(prior="magic"), "prior"),
+                      (dict(refine="learned"), "not built yet"), (dict(verify="bullet"), "verify"),
+                      (dict(time_budget_s=-1), "time_budget_s"), (dict(workers=0), "workers")):
+        with pytest.raises(InvalidConfig, match=match):
+            optigrasp.plan_grasp(box_cloud, **kw)
+
+
+def write_pcd(path, points, binary: bool):
+    header = ["# .PCD v0.7", "VERSION 0.7", "FIELDS x y z intensity", "SIZE 4 4 4 4", "TYPE F F F F", "COUNT 1 1 1 1",
+              f"WIDTH {len(points)}", "HEIGHT 1", "VIEWPOINT 0 0 0 1 0 0 0", f"POINTS {len(points)}", f"DATA {'binary' if binary else 'ascii'}"]
+    data = np.hstack([points, np.ones((len(points), 1))]).astype(np.float32)
+    with open(path, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode())
+        if binary:
+            f.write(data.tobytes())
+        else:
+            f.write("\n".join(" ".join(f"{v:.7g}" for v in row) for row in data).encode() + b"\n")
+
+
+def test_cloud_files_of_every_kind_are_read(tmp_path, box_cloud):
+    p = box_cloud[:300]
+    np.save(tmp_path / "c.npy", p)
+    trimesh.PointCloud(p).export(tmp_path / "c.ply")
+    np.savetxt(tmp_path / "c.xyz", p)
+    write_pcd(tmp_path / "a.pcd", p, binary=False)
+    write_pcd(tmp_path / "b.pcd", p, binary=True)
+    for name in ("c.npy", "c.ply", "c.xyz", "a.pcd", "b.pcd"):
+        np.testing.assert_allclose(read_cloud(tmp_path / name), p, atol=1e-6, err_msg=name)
+    trimesh.creation.box([0.05, 0.05, 0.05]).export(tmp_path / "m.obj")
+    samples = read_cloud(tmp_path / "m.obj", mesh_samples=500, seed=3)
+    assert samples.shape == (500, 3) and np.abs(samples).max() <= 0.025 + 1e-9
+    np.save(tmp_path / "obj.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(InvalidPointCloud, match="obj.npy: cannot read"):
+        read_cloud(tmp_path / "obj.npy")
+    (tmp_path / "bad.pcd").write_text("VERSION 0.7\nFIELDS a b\n")
+    with pytest.raises(InvalidPointCloud, match="bad.pcd"):
+        read_cloud(tmp_path / "bad.pcd")
+
+
+def test_plan_command_writes_grasps_and_bad_input_is_one_line(tmp_path, box_cloud):
+    np.save(tmp_path / "box.npy", box_cloud)
+    r = run("plan", str(tmp_path / "box.npy"), "--num", "2", "--no-verify", "--json")
+    assert r.returncode == 0, r.stderr
+    out = optigrasp.GraspSet.load(tmp_path / "box.grasps.npz")
+    assert len(out) == 2 and out.meta["verify"] is None
+    np.save(tmp_path / "mm.npy", box_cloud * 1000)
+    for args in (["plan", str(tmp_path / "mm.npy")], ["plan", str(tmp_path / "nothing.ply")],
+                 ["plan", str(tmp_path / "box.npy"), "--hand", "barrett"], ["plan", str(tmp_path / "box.npy"), "--num", "0"]):
+        r = run(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("optigrasp: error: "), (args, r.stderr)
