@@ -22,9 +22,12 @@ palm touches. So ``ok`` means solved, within ``epsilon_m`` and in contact.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import multiprocessing
+import signal
+import threading
 import time
 
 import numpy as np
@@ -405,9 +408,38 @@ class Refiner:
             from tqdm import tqdm
 
             it = tqdm(it, desc="refining", unit="grasp")
-        for i in it:
-            rows.append(self.refine_one(grasps.wrist_pos[i], grasps.wrist_quat[i], grasps.joints[i]))
+        with deferred_interrupt() as check:
+            for i in it:
+                rows.append(self.refine_one(grasps.wrist_pos[i], grasps.wrist_quat[i], grasps.joints[i]))
+                check()
         return _result(self.hand, rows, self.config, grasps.meta)
+
+
+@contextlib.contextmanager
+def deferred_interrupt():
+    """Ctrl-C (SIGINT) held back until the caller's ``check()``, then raised as KeyboardInterrupt.
+
+    CasADi checks for interrupts inside IPOPT's iterations and, when Python's handler raises
+    there, swallows the KeyboardInterrupt with a warning and goes on. Here the handler only
+    records the signal; ``check()`` between grasps (and leaving the block) raises it, so a run
+    stops within one grasp's refinement. Outside the main thread signals cannot be handled and
+    nothing changes.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: None
+        return
+    caught = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+
+    def check():
+        if caught:
+            raise KeyboardInterrupt
+
+    try:
+        yield check
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    check()
 
 
 @functools.lru_cache(maxsize=8)

@@ -771,3 +771,34 @@ def test_a_grasp_that_touches_nothing_is_not_ok(allegro_problem):
     assert far["status"] == "no_contact" and far["after"].penetration == 0.0
     near = ref.refine_one(g.wrist_pos[2], g.wrist_quat[2], g.joints[2])
     assert near["status"] == "ok"
+
+
+_INTERRUPT_SCRIPT = r"""
+import os, signal, sys, threading
+import numpy as np
+from optigrasp import GraspSet, load_hand
+from optigrasp.geometry import ObjectGeometry
+from optigrasp.solvers.refine import Refiner
+cases = sys.argv[1]
+g = GraspSet.load(cases + "/allegro_cyl.npz")
+g = GraspSet.concatenate([g] * 20)
+ref = Refiner(load_hand("allegro"), ObjectGeometry.from_mesh(cases + "/cyl6x12.obj"))
+ref.refine_one(g.wrist_pos[0], g.wrist_quat[0], g.joints[0])  # warm: the next grasps take ~0.1 s each
+threading.Timer(1.0, lambda: os.kill(os.getpid(), signal.SIGINT)).start()
+try:
+    ref(g)
+except KeyboardInterrupt:
+    print("interrupted")
+    sys.exit(130)
+print("finished all", len(g))
+"""
+
+
+def test_ctrl_c_stops_a_one_worker_refinement():
+    """SIGINT during IPOPT: CasADi would swallow it; the refinement stops within one grasp."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", _INTERRUPT_SCRIPT, str(JUDGE_CASES)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 130, (r.stdout, r.stderr[-2000:])
+    assert r.stdout.strip() == "interrupted"
