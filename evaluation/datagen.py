@@ -34,7 +34,7 @@ from optigrasp.grasps import GraspSet
 from optigrasp.provenance import provenance
 from optigrasp.rotations import matrix_to_quat, rotvec_to_matrix
 
-from optigrasp.checks import check_workers
+from optigrasp.checks import check_workers, worker_ignores_interrupt
 from optigrasp.evaluation.judge import Judge, JudgeConfig
 
 __all__ = ["DatagenConfig", "GraspSampler", "run_datagen", "sample_grasps", "object_seed"]
@@ -343,7 +343,7 @@ def _map(jobs, workers: int, backend: str):
         for j in jobs:
             yield _object_job(j)
         return
-    with multiprocessing.get_context("fork").Pool(workers) as pool:
+    with multiprocessing.get_context("fork").Pool(workers, initializer=worker_ignores_interrupt) as pool:
         yield from pool.imap_unordered(_object_job, jobs)
 
 

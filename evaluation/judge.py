@@ -1,4 +1,4 @@
-"""The judge: MuJoCo replay of grasps and the metrics of the field (PROTOCOL.md §1–2).
+"""The judge: MuJoCo replay of grasps and the metrics of the field (docs/protocol.md §1–2).
 
 ``judge(hand, obj, grasps, config)`` runs, for every grasp:
 
@@ -37,7 +37,7 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from optigrasp.checks import check_grasps, check_workers
+from optigrasp.checks import check_grasps, check_workers, worker_ignores_interrupt
 from optigrasp.collision import IDENTITY, signed_distance
 from optigrasp.errors import InvalidConfig, InvalidGrasp
 from optigrasp.grasps import GraspSet, atomic_write_npz
@@ -56,7 +56,7 @@ FORCE_DIRECTIONS = np.array([[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0
 
 @dataclasses.dataclass(frozen=True)
 class JudgeConfig:
-    """Constants of the judge (defaults: PROTOCOL.md, after DexGraspBench's main branch).
+    """Constants of the judge (defaults: docs/protocol.md, after DexGraspBench's main branch).
 
     Physics: ``timestep`` s; ``friction`` (sliding, torsional); ``condim``; ``impratio``;
     ``noslip_iterations``; ``hand_solref`` (s, damping ratio); ``hand_solimp``; ``actuator_kp``
@@ -540,7 +540,7 @@ def judge(hand, obj, grasps: GraspSet, config: JudgeConfig | None = None, worker
 
         bar = tqdm(total=k, desc="judging", unit="grasp")
     try:
-        with ctx.Pool(workers) as pool:
+        with ctx.Pool(workers, initializer=worker_ignores_interrupt) as pool:
             for chunk, out in zip(chunks, pool.imap(_worker_run, chunks)):
                 for i, row in zip(chunk, out):
                     rows[i] = row

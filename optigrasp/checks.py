@@ -6,7 +6,7 @@ import numpy as np
 
 from optigrasp.errors import InvalidConfig, InvalidGrasp
 
-__all__ = ["check_workers", "check_grasps", "JOINT_LIMIT_TOLERANCE_RAD"]
+__all__ = ["check_workers", "check_grasps", "worker_ignores_interrupt", "JOINT_LIMIT_TOLERANCE_RAD"]
 
 JOINT_LIMIT_TOLERANCE_RAD = 1e-4  # rounding slack: a file written in float32 may sit just past a limit
 
@@ -35,3 +35,11 @@ def check_grasps(hand, grasps) -> None:
                 f"[{hand.joint_lower[j]:.4g}, {hand.joint_upper[j]:.4g}] ({int(bad.any(axis=1).sum())} grasps out of range); "
                 "clip them with hand.clip_joints"
             )
+
+
+def worker_ignores_interrupt() -> None:
+    """Pool initializer: a worker process ignores Ctrl-C; the parent gets it, stops the pool
+    (terminating the workers) and reports one line, instead of every worker printing a traceback."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)

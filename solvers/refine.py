@@ -32,7 +32,7 @@ import time
 
 import numpy as np
 
-from optigrasp.checks import check_grasps, check_workers
+from optigrasp.checks import check_grasps, check_workers, worker_ignores_interrupt
 from optigrasp.grasps import GraspSet
 from optigrasp.provenance import provenance
 from optigrasp.rotations import slerp
@@ -523,7 +523,7 @@ def refine(hand, obj, grasps: GraspSet, config: RefineConfig | None = None, work
     _WORKER.update(refiner=Refiner(hand, obj, config), grasps=grasps)
     rows: list = [None] * k
     try:
-        with multiprocessing.get_context("fork").Pool(workers) as pool:
+        with multiprocessing.get_context("fork").Pool(workers, initializer=worker_ignores_interrupt) as pool:
             for chunk, out in zip(chunks, pool.imap(_worker_run, chunks)):
                 for i, row in zip(chunk, out):
                     rows[i] = row

@@ -17,16 +17,22 @@ def run(*args, **kw):
 
 
 @pytest.mark.slow
-def test_demo_writes_a_picture(tmp_path):
+def test_demo_plans_judges_and_draws(tmp_path):
     from PIL import Image
 
-    r = run("demo", "--hand", "allegro", "--out", str(tmp_path), "--width", "320", "--height", "240")
+    r = run("demo", "--object", "box_v00", "--num", "2", "--out", str(tmp_path), "--width", "320", "--height", "240")
     assert r.returncode == 0, r.stderr
-    assert "hand allegro" in r.stdout and "16" in r.stdout
-    img = np.asarray(Image.open(tmp_path / "allegro.png"))
-    assert img.shape == (240, 320, 3)
+    assert "planning 2 allegro grasps for box_v00 from one depth view" in r.stdout
+    assert "judged on the true mesh:" in r.stdout
+    img = np.asarray(Image.open(tmp_path / "box_v00.png"))
+    assert img.shape[2] == 3 and img.shape[0] >= 100
     # the hand (dark) and the backdrop (light) are both in the picture
-    assert (img.mean(axis=2) < 60).mean() > 0.02 and (img.mean(axis=2) > 150).mean() > 0.2
+    assert (img.mean(axis=2) < 60).mean() > 0.01 and (img.mean(axis=2) > 150).mean() > 0.2
+
+
+def test_demo_of_an_unknown_object_is_one_line(tmp_path):
+    r = run("demo", "--object", "teapot", "--out", str(tmp_path / "d"))
+    assert r.returncode == 2 and "unknown object 'teapot'" in r.stderr and not (tmp_path / "d").exists()
 
 
 def test_unknown_hand_is_one_line():
@@ -146,3 +152,24 @@ def test_render_errors_are_one_line(tmp_path):
     one_line_error(r, "file")
     empty = g.subset(np.zeros(len(g), dtype=bool)).save(tmp_path / "empty.npz")
     one_line_error(run("render", str(empty), "--object", sphere, "--out", str(tmp_path / "p.png")), "holds no grasps")
+
+
+@pytest.mark.slow
+def test_ctrl_c_with_two_workers_is_one_line(tmp_path):
+    """Ctrl-C reaches the whole process group: the workers stay quiet, the command says one line."""
+    import signal
+    import time
+
+    from optigrasp import GraspSet
+
+    g = GraspSet.load(JUDGE_CASES / "allegro_sphere.npz")
+    path = GraspSet.concatenate([g] * 4).save(tmp_path / "many.npz")
+    proc = subprocess.Popen([sys.executable, "-m", "optigrasp.cli", "eval", str(path), "--object", str(JUDGE_CASES / "sphere6cm.obj"),
+                             "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            env={**os.environ, "MUJOCO_GL": "egl"})
+    time.sleep(6.0)  # the workers are judging by now
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines() == ["optigrasp: interrupted"], err
+    assert not (tmp_path / "many.judge.npz").exists()
