@@ -72,6 +72,18 @@ def atomic_write_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> 
     return path
 
 
+def _shard_hand(path: pathlib.Path) -> dict:
+    """``hand`` and ``joint_names`` of a dataset shard, from its dataset's index.json."""
+    index = path.resolve().parents[2] / "index.json" if len(path.resolve().parents) > 2 else None
+    if index is None or not index.is_file():
+        raise InvalidGraspFile(f"{path}: a grasp dataset shard whose dataset index (DIR/index.json for DIR/shards/OBJECT/K.npz) is missing")
+    try:
+        info = json.loads(index.read_text())
+        return {"hand": np.array(info["hand"]), "joint_names": np.array(info["joint_names"], dtype=str)}
+    except (json.JSONDecodeError, KeyError) as e:
+        raise InvalidGraspFile(f"{path}: its dataset index {index} is unreadable ({e})") from None
+
+
 @dataclasses.dataclass(frozen=True)
 class GraspSet:
     """K grasps of one hand. Arrays are read-only; build a new set to change one.
@@ -220,9 +232,15 @@ class GraspSet:
         try:
             with np.load(path, allow_pickle=False) as data:
                 missing = [k for k in GRASP_FILE_KEYS if k not in data.files and k != "meta"]
+                shard_keys = {}
+                if set(missing) <= {"hand", "joint_names"} and "taxonomy" in data.files:
+                    # a shard of a grasp dataset (DIR/shards/OBJECT/K.npz): hand and joints are in DIR/index.json
+                    shard_keys = _shard_hand(path)
+                    missing = [k for k in missing if k not in shard_keys]
                 if missing:
                     raise InvalidGraspFile(f"{path}: missing keys {missing} (a grasp file needs {list(GRASP_FILE_KEYS)})")
                 arrays = {k: data[k] for k in GRASP_FILE_KEYS if k in data.files}
+                arrays.update(shard_keys)
                 arrays.setdefault("meta", np.array("{}"))  # meta is optional: files from elsewhere lack it
         except (zipfile.BadZipFile, OSError, EOFError) as e:
             raise InvalidGraspFile(f"{path}: not a readable .npz file ({e})") from None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pathlib
 
 import numpy as np
 import pytest
@@ -217,3 +218,16 @@ def test_a_job_needs_a_whole_number_of_workers(tmp_path, bad):
     with pytest.raises(InvalidConfig, match="workers"):
         run_datagen("allegro", OBJECTS[:1], tmp_path / "out", per_object=1, seed=7, workers=bad, config=CFG)
     assert not (tmp_path / "out").exists()  # refused before any work
+
+
+def test_a_dataset_shard_reads_as_a_grasp_file():
+    """`optigrasp eval DIR/shards/OBJ/K.npz`: hand and joints come from the dataset's index."""
+    from optigrasp import GraspSet
+    from optigrasp.dataset import GraspDataset
+
+    root = pathlib.Path(__file__).resolve().parents[1] / "assets" / "datasets" / "leap"
+    ds = GraspDataset(root)
+    obj = ds.objects[0]
+    g = GraspSet.load(root / "shards" / obj / "0000.npz")
+    assert g.hand == "leap" and g.joint_names == ds.joint_names
+    np.testing.assert_array_equal(g.joints, ds.load_shard(obj, 0).grasps.joints)

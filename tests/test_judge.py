@@ -238,8 +238,14 @@ def test_cli_eval_json_and_render(tmp_path, sphere_case):
                 "self_penetration_mm_max", "epsilon_mean", "contact_count_mean", "seconds_per_grasp"):
         assert key in out
     assert out["n_grasps"] == 2 and out["success_rate"] == 0.5
-    per_grasp = np.load(tmp_path / "g.judge.npz", allow_pickle=False)
+    per_grasp = np.load(tmp_path / "g.sphere6cm.judge.npz", allow_pickle=False)  # named after the object judged on
     assert per_grasp["success"].tolist() == [True, False]
+    assert json.loads(str(per_grasp["meta"]))["object"] == "sphere6cm" and out["results"].endswith("g.sphere6cm.judge.npz")
+    r = subprocess.run([sys.executable, "-m", "optigrasp.cli", "eval", str(path), "--object", str(CASES / "cyl6x12.obj"), "--json",
+                        "--out", str(tmp_path / "on_cylinder.npz")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(str(np.load(tmp_path / "on_cylinder.npz")["meta"]))["object"] == "cyl6x12"
+    assert np.load(tmp_path / "g.sphere6cm.judge.npz")["success"].tolist() == [True, False]  # not overwritten
     r = subprocess.run([sys.executable, "-m", "optigrasp.cli", "render", str(path), "--object", str(CASES / "sphere6cm.obj"), "--out", str(tmp_path / "g.png"), "--width", "320", "--height", "240"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     from PIL import Image
