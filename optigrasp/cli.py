@@ -36,19 +36,45 @@ def _usage_error(message: str):
 
 def _cmd_demo(args) -> int:
     import numpy as np
+    import trimesh
 
-    from optigrasp.evaluation.render import RenderConfig, render_hand, save_png
-    from optigrasp.hands import known_hands, load_hand
+    from optigrasp.evaluation.judge import judge
+    from optigrasp.evaluation.render import RenderConfig, render_grasp, save_png, tile_images
+    from optigrasp.hands import load_hand
+    from optigrasp.objects import load_object, object_info, object_names, object_path
+    from optigrasp.planner import plan_grasp
+    from optigrasp.views import partial_view
 
-    out = pathlib.Path(args.out)
-    names = [args.hand] if args.hand else known_hands()
-    for name in names:
-        hand = load_hand(name)
-        print(hand.summary())
-        joints = hand.clip_joints(hand.open_posture + 0.35 * hand.closing)
-        image = render_hand(hand, np.zeros(3), np.array([1.0, 0, 0, 0]), joints, RenderConfig(width=args.width, height=args.height))
-        path = save_png(image, out / f"{name}.png")
-        print(f"  picture    {path}")
+    name = args.object or object_names("validation")[0]
+    object_info(name)  # an unknown name fails here, before any work
+    mesh = trimesh.load(object_path(name), force="mesh")
+    if args.view == "single":
+        view = partial_view(mesh, seed=args.seed)
+        cloud, to_mesh = view.points, view.cloud_to_object
+        what = f"one depth view ({len(cloud)} points, camera frame)"
+    else:
+        cloud, to_mesh = np.asarray(trimesh.sample.sample_surface(mesh, 2048, seed=args.seed)[0]), np.eye(4)
+        what = f"2048 surface samples"
+    hand = load_hand(args.hand)
+    print(f"planning {args.num} {hand.name} grasps for {name} from {what}")
+    say = lambda line: print(f"  {line}", file=sys.stderr, flush=True)  # noqa: E731
+    grasps = plan_grasp(cloud, hand=hand, num_grasps=args.num, view="partial" if args.view == "single" else "complete",
+                        seed=args.seed, workers=args.workers, progress=say)
+    on_mesh = grasps.transformed(to_mesh)  # from the cloud's frame to the mesh's
+    obj = load_object(name)
+    verdict = judge(hand, obj, on_mesh, workers=args.workers)
+    print(f"{'#':>3} {'planner says':>22} {'true mesh':>10} {'pen mm':>7} {'grip':>6}")
+    for i in range(len(grasps)):
+        print(f"{i:3d} {grasps.status[i]:>22} {'success' if verdict.success[i] else verdict.failure[i]:>10} "
+              f"{verdict.penetration_depth_mm[i]:7.2f} {-grasps.score[i]:6.3f}")
+    seconds = grasps.meta["seconds"]
+    print(f"judged on the true mesh: {int(verdict.success.sum())}/{len(grasps)} succeed; planning took {seconds['total']:.1f} s "
+          f"({', '.join(f'{k} {v:.2f}' for k, v in seconds.items() if k != 'total')})")
+    n = min(len(grasps), 4)
+    if n:
+        cfg = RenderConfig(width=args.width // min(n, 2), height=args.height // (-(-n // 2)))
+        image = tile_images([render_grasp(hand, obj, on_mesh, i, cfg) for i in range(n)], columns=min(n, 2))
+        print(f"picture of the best {n}: {save_png(image, pathlib.Path(args.out) / f'{name}.png')}")
     return 0
 
 
@@ -142,8 +168,8 @@ def _cmd_eval(args) -> int:
     grasps, hand = _load_grasps(args.grasps, args.hand)
     obj, obj_spec = _object_geometry(args.object)
     result = judge(hand, obj, grasps, JudgeConfig(setting=args.setting), workers=args.workers, progress=not args.json and sys.stderr.isatty())
-    out = pathlib.Path(args.grasps).with_suffix("")
-    out_path = result.save(out.parent / f"{out.name}.judge.npz")
+    src = pathlib.Path(args.grasps).with_suffix("")
+    out_path = result.save(args.out or src.parent / f"{src.name}.{obj.name}.judge.npz")  # one file per object judged on
     summary = result.summary()
     if args.json:
         print(json.dumps(dict(summary, results=str(out_path))))
@@ -359,9 +385,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress to stderr")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("demo", help="load each hand, print its summary and write a picture of it")
-    p.add_argument("--hand", help="only this hand")
-    p.add_argument("--out", default="optigrasp-demo", help="folder for the PNG files (default: optigrasp-demo)")
+    p = sub.add_parser("demo", help="plan grasps for a bundled object from one depth view, judge them on its true mesh, draw the best")
+    p.add_argument("--object", help="a bundled object (default: the first validation object)")
+    p.add_argument("--hand", default="allegro")
+    p.add_argument("--num", type=_positive_int, default=4, help="grasps to plan (default 4)")
+    p.add_argument("--view", choices=["single", "complete"], default="single", help="one depth view (default) or the whole surface")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=_positive_int, default=1)
+    p.add_argument("--out", default="optigrasp-demo", help="folder for the picture (default: optigrasp-demo)")
     p.add_argument("--width", type=_positive_int, default=800)
     p.add_argument("--height", type=_positive_int, default=600)
     p.set_defaults(func=_cmd_demo)
@@ -380,11 +411,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help='with list: {"train": [...], "validation": [...]}')
     p.set_defaults(func=_cmd_objects)
 
-    p = sub.add_parser("eval", help="judge grasps in MuJoCo (PROTOCOL.md) and print their metrics")
+    p = sub.add_parser("eval", help="judge grasps in MuJoCo (docs/protocol.md) and print their metrics")
     p.add_argument("grasps", help="a grasp file (.npz)")
     p.add_argument("--object", required=True, help="the object's mesh file, or the name of a bundled object")
     p.add_argument("--hand", help="hand name (default: the one in the grasp file)")
     p.add_argument("--setting", choices=["fc", "seed"], default="fc")
+    p.add_argument("--out", help="per-grasp results file (default: GRASPS.OBJECT.judge.npz beside the input)")
     p.add_argument("--workers", type=_positive_int, default=1)
     p.add_argument("--json", action="store_true", help="print one JSON line of aggregates")
     p.set_defaults(func=_cmd_eval)
