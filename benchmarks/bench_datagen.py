@@ -86,7 +86,7 @@ def main() -> int:
         b = out["bundled"]
         print(f"bundled dataset: {b['grasps']} grasps on {b['objects']} objects, acceptance {100 * b['acceptance_rate']:.1f} %; per taxonomy {b['per_taxonomy']}")
         if "fc_sample" in b:
-            print(f"  of a sample of {b['fc_sample']['grasps']} of its grasps, {100 * b['fc_sample']['fc_success_rate']:.1f} % pass the fc test (PROTOCOL.md §1)")
+            print(f"  of a sample of {b['fc_sample']['grasps']} of its grasps, {100 * b['fc_sample']['fc_success_rate']:.1f} % pass the fc test (docs/protocol.md §1)")
     print(f"commit {out['provenance']['commit']}")
     return 0
 

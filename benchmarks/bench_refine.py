@@ -17,7 +17,7 @@ clearance: fingers squeeze 10° past contact), ``wrench`` (the wrench term on, t
 off), and any RefineConfig fields given as JSON with ``--row NAME=JSON``. Figures per row:
 median and 90th-percentile seconds per refined grasp on one core, outer and IPOPT iterations,
 penetration before/after (exact, coal) and at the pregrasp, share of grasps with judged
-penetration ≤ 1 mm at grasp and pregrasp, and judged success (PROTOCOL.md §1, fc setting);
+penetration ≤ 1 mm at grasp and pregrasp, and judged success (docs/protocol.md §1, fc setting);
 where the time goes (IPOPT's own work per iteration, the NLP function evaluations, the rest);
 the median in units of the run's IPOPT iteration (comparable between runs on a machine whose
 speed changes); for rows with the balanced squeeze, judged success of the grasps whose grip balances and of the others;

@@ -1,4 +1,4 @@
-"""Grasp metrics of PROTOCOL.md §2 that do not need simulation.
+"""Grasp metrics of docs/protocol.md §2 that do not need simulation.
 
 - ε (Q1, Ferrari–Canny): contact forces within linearized friction cones, 6-D wrenches with
   torque divided by the mean contact radius, distance from the origin to their convex hull.

@@ -1,0 +1,136 @@
+"""Planner benchmark: plan_grasp(cloud) end to end, judged on the true mesh.
+
+    python benchmarks/bench_plan.py [--objects validation] [--stride 4] [--num 4] [--rows complete,complete_noverify,single,complete_w2]
+                                    [--seed 0] [--judge-workers 2] [--json OUT.json]
+
+For every ``--stride``-th object of ``--objects``: a **complete** cloud (2048 surface samples of
+the mesh, moved to a random rigid frame, seeded per object) and a **single** depth view
+(``partial_view``, camera frame, origin at the view's centroid). Each row plans ``--num`` grasps
+with ``plan_grasp`` (the shipped CVAE, the NLP) and a row's own settings:
+
+- ``complete``: complete clouds, verified in MuJoCo, one worker;
+- ``complete_noverify``: the same without verification;
+- ``complete_w2``: verified, two workers;
+- ``single``: single views, verified, one worker.
+
+The returned grasps are taken to the mesh frame and judged there (fc setting, the object's own
+convex pieces). Figures per row: judged success of the returned grasps (and of those the
+planner calls verified), the share within 1 mm of the true mesh (coal penetration depth), seconds
+per stage (summed over objects) and per returned grasp, IPOPT iterations per refined grasp.
+"""
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+ROWS = {
+    "complete": {"input": "complete", "verify": "mujoco", "workers": 1},
+    "complete_noverify": {"input": "complete", "verify": None, "workers": 1},
+    "complete_w2": {"input": "complete", "verify": "mujoco", "workers": 2},
+    "single": {"input": "single", "verify": "mujoco", "workers": 1},
+}
+
+
+def random_rigid(rng):
+    from optigrasp.rotations import quat_to_matrix, random_quat
+
+    T = np.eye(4)
+    T[:3, :3] = quat_to_matrix(random_quat(rng))
+    T[:3, 3] = rng.uniform(-0.3, 0.3, 3)
+    return T
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--hand", default="allegro")
+    parser.add_argument("--objects", default="validation")
+    parser.add_argument("--stride", type=int, default=4, help="every k-th object of the set")
+    parser.add_argument("--num", type=int, default=4, help="grasps per plan_grasp call")
+    parser.add_argument("--rows", default=",".join(ROWS))
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--judge-workers", type=int, default=2, help="processes for judging on the true mesh (not timed)")
+    parser.add_argument("--json", type=pathlib.Path)
+    args = parser.parse_args()
+    rows = [r for r in args.rows.split(",") if r]
+    unknown = sorted(set(rows) - set(ROWS))
+    if unknown:
+        parser.error(f"unknown rows {unknown}; rows: {', '.join(ROWS)}")
+
+    import torch
+
+    torch.set_num_threads(1)
+    import trimesh
+
+    from optigrasp import load_hand, plan_grasp
+    from optigrasp.evaluation.judge import judge
+    from optigrasp.objects import load_object, object_path, resolve_object_names
+    from optigrasp.provenance import provenance
+    from optigrasp.views import partial_view
+
+    hand = load_hand(args.hand)
+    names = resolve_object_names(args.objects)[:: args.stride]
+    inputs = {}
+    for i, name in enumerate(names):
+        rng = np.random.default_rng([args.seed, i])
+        mesh = trimesh.load(object_path(name), force="mesh")
+        points = np.asarray(trimesh.sample.sample_surface(mesh, 2048, seed=int(rng.integers(2**31)))[0])
+        M = random_rigid(rng)
+        view = partial_view(mesh, seed=int(rng.integers(2**31)))
+        inputs[name] = {"complete": (points @ M[:3, :3].T + M[:3, 3], np.linalg.inv(M)), "single": (view.points, view.cloud_to_object)}
+    # warm-up: load the prior and build the refinement problem outside every row's time
+    plan_grasp(inputs[names[0]]["complete"][0], hand=hand, num_grasps=1, verify=None, seed=args.seed)
+    results = {}
+    for row in rows:
+        spec = ROWS[row]
+        rec = {"success": [], "verified": [], "pen_mm": [], "seconds": {}, "returned": 0, "ipopt": [], "decided_partial": 0}
+        t_row = time.perf_counter()
+        for name in names:
+            cloud, to_mesh = inputs[name][spec["input"]]
+            g = plan_grasp(cloud, hand=hand, num_grasps=args.num, verify=spec["verify"], workers=spec["workers"], seed=args.seed)
+            for k, v in g.meta["seconds"].items():
+                rec["seconds"][k] = rec["seconds"].get(k, 0.0) + v
+            if g.meta["ipopt_iterations_mean"] is not None:
+                rec["ipopt"].append(g.meta["ipopt_iterations_mean"])
+            rec["decided_partial"] += g.meta["view"]["decided"] == "partial"
+            rec["returned"] += len(g)
+            if len(g):
+                v = judge(hand, load_object(name), g.transformed(to_mesh), workers=args.judge_workers)
+                rec["success"].extend(v.success.tolist())
+                rec["verified"].extend((g.status == "verified").tolist())
+                rec["pen_mm"].extend(v.penetration_depth_mm.tolist())
+            print(f"{row:18s} {name:14s} {len(g)} grasps, true-mesh success {np.mean(v.success) if len(g) else 0:4.0%}, "
+                  f"{g.meta['seconds']['total']:.2f} s", flush=True)
+        success, verified, pen = np.array(rec["success"]), np.array(rec["verified"]), np.array(rec["pen_mm"])
+        results[row] = {
+            **spec, "objects": len(names), "returned": rec["returned"],
+            "success": float(success.mean()) if len(success) else None,
+            "success_of_verified": float(success[verified].mean()) if verified.any() else None,
+            "verified_share": float(verified.mean()) if len(verified) else None,
+            "within_1mm": float(np.mean(pen <= 1.0)) if len(pen) else None,
+            "seconds": rec["seconds"], "seconds_per_returned_grasp": rec["seconds"].get("total", 0.0) / max(1, rec["returned"]),
+            "ipopt_iterations_mean": float(np.mean(rec["ipopt"])) if rec["ipopt"] else None,
+            "decided_partial": rec["decided_partial"], "wall_seconds": time.perf_counter() - t_row,
+        }
+    print()
+    print(f"{'row':18s} {'grasps':>6s} {'success':>8s} {'of verified':>11s} {'≤1 mm':>6s} {'s/grasp':>8s} {'ipopt':>6s}  seconds per stage (all objects)")
+    fmt = lambda v, f: (f % v) if v is not None else "—"  # noqa: E731
+    for row, r in results.items():
+        stages = ", ".join(f"{k} {v:.1f}" for k, v in r["seconds"].items() if k != "total")
+        print(f"{row:18s} {r['returned']:6d} {fmt(r['success'] and 100 * r['success'], '%7.1f%%')} {fmt(r['success_of_verified'] and 100 * r['success_of_verified'], '%10.1f%%')} "
+              f"{fmt(r['within_1mm'] and 100 * r['within_1mm'], '%5.1f%%')} {r['seconds_per_returned_grasp']:8.3f} {fmt(r['ipopt_iterations_mean'], '%6.1f')}  {stages}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"rows": results, "objects": names, "argv": sys.argv[1:], "provenance": provenance()}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
