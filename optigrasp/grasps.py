@@ -155,7 +155,7 @@ class GraspSet:
         wrist_pos = np.atleast_2d(np.asarray(wrist_pos, dtype=float))
         wrist_quat = np.atleast_2d(np.asarray(wrist_quat, dtype=float))
         joints = np.atleast_2d(np.asarray(joints, dtype=float))
-        pre = [hand.pregrasp(t, q, th) for t, q, th in zip(wrist_pos, wrist_quat, joints)]
+        pre_pos, pre_quat, pre_joints = hand.pregrasps(wrist_pos, wrist_quat, joints)
         k = len(wrist_pos)
         return cls(
             hand=hand.name,
@@ -163,9 +163,9 @@ class GraspSet:
             wrist_pos=wrist_pos,
             wrist_quat=wrist_quat / np.linalg.norm(wrist_quat, axis=1, keepdims=True),
             joints=joints,
-            pregrasp_wrist_pos=np.array([p[0] for p in pre]).reshape(k, 3),
-            pregrasp_wrist_quat=np.array([p[1] for p in pre]).reshape(k, 4),
-            pregrasp_joints=np.array([p[2] for p in pre]).reshape(k, hand.n_joints),
+            pregrasp_wrist_pos=pre_pos.reshape(k, 3),
+            pregrasp_wrist_quat=pre_quat.reshape(k, 4),
+            pregrasp_joints=pre_joints.reshape(k, hand.n_joints),
             squeeze_joints=hand.squeeze_joints(joints).reshape(k, hand.n_joints),
             score=np.zeros(k) if score is None else score,
             status=np.full(k, "ok") if status is None else status,

@@ -359,6 +359,33 @@ class HandModel:
         T = self.body_poses(wrist_pos, wrist_quat, joints)[self.palm_body]
         return T[:3, :3] @ self.palm_normal
 
+    @functools.cached_property
+    def _palm_normal_in_root(self):
+        """The palm normal in the root (MJCF world) frame when no joint moves the palm, else None."""
+        b = self.palm_body
+        while b >= 0:
+            if self.tree.joint[b] >= 0:
+                return None
+            b = self.tree.parent[b]
+        T = self.body_poses(np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(self.n_joints))[self.palm_body]
+        return T[:3, :3] @ self.palm_normal
+
+    def pregrasps(self, wrist_pos, wrist_quat, joints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`pregrasp` of K grasps at once: (K, 3), (K, 4), (K, n)."""
+        from optigrasp.rotations import quat_to_matrix
+
+        t, q, th = (np.atleast_2d(np.asarray(a, dtype=float)) for a in (wrist_pos, wrist_quat, joints))
+        n_root = self._palm_normal_in_root
+        if n_root is None or len(t) == 0:
+            pre = [self.pregrasp(*g) for g in zip(t, q, th)]
+            return (np.array([p[0] for p in pre]).reshape(-1, 3), np.array([p[1] for p in pre]).reshape(-1, 4),
+                    np.array([p[2] for p in pre]).reshape(-1, self.n_joints))
+        for g in zip(t, q, th):
+            self.check_grasp(*g)
+        q = q / np.linalg.norm(q, axis=1, keepdims=True)
+        normals = quat_to_matrix(q) @ n_root
+        return t - self.pregrasp_backoff * normals, q.copy(), self.pregrasp_joints(th)
+
     def pregrasp(self, wrist_pos, wrist_quat, joints) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pregrasp (wrist_pos, wrist_quat, joints): fingers opened, wrist backed off along −palm normal."""
         t, q, th = self.check_grasp(wrist_pos, wrist_quat, joints)

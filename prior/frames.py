@@ -47,12 +47,14 @@ def farthest_point_indices(points: np.ndarray, n: int) -> np.ndarray:
     p = np.asarray(points, dtype=float)
     if len(p) <= n:
         return np.arange(len(p))
-    first = int(np.argmax(np.einsum("ij,ij->i", p - p.mean(0), p - p.mean(0))))
+    d = p - p.mean(0)
+    first = int(np.argmax(np.einsum("ij,ij->i", d, d)))
+    x, y, z = (np.ascontiguousarray(p[:, k]) for k in range(3))  # per-axis arrays: fewer, cheaper numpy calls
     chosen = np.empty(n, dtype=int)
     chosen[0] = first
-    dist = np.einsum("ij,ij->i", p - p[first], p - p[first])
+    dist = (x - x[first]) ** 2 + (y - y[first]) ** 2 + (z - z[first]) ** 2
     for i in range(1, n):
         j = int(np.argmax(dist))
         chosen[i] = j
-        dist = np.minimum(dist, np.einsum("ij,ij->i", p - p[j], p - p[j]))
+        np.minimum(dist, (x - x[j]) ** 2 + (y - y[j]) ** 2 + (z - z[j]) ** 2, out=dist)
     return chosen

@@ -129,3 +129,15 @@ def test_bad_grasp_input(allegro):
         allegro.forward_kinematics(np.zeros(3), [2, 0, 0, 0], np.zeros(16))
     with pytest.raises(optigrasp.InvalidGrasp, match="NaN"):
         allegro.contact_points([np.nan, 0, 0], [1, 0, 0, 0], np.zeros(16))
+
+
+def test_batched_pregrasps_equal_the_per_grasp_rule(hand, rng):
+    from tests.conftest import random_grasps
+
+    t, q, th = random_grasps(hand, rng, 6)
+    pos, quat, joints = hand.pregrasps(t, q, th)
+    for i in range(6):
+        p, qq, j = hand.pregrasp(t[i], q[i], th[i])
+        np.testing.assert_allclose(pos[i], p, atol=1e-12)
+        np.testing.assert_allclose(quat[i], qq, atol=1e-12)
+        np.testing.assert_allclose(joints[i], j, atol=1e-12)
