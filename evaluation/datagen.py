@@ -54,6 +54,8 @@ class DatagenConfig:
         min_fingers_in_contact: fingers touching (the thumb among them) to keep a candidate.
         attempts_per_shard: attempts in one shard (the unit of work and of resumption).
         max_shards_per_object: give up on an object after this many shards.
+        max_self_penetration_m: a candidate whose fingers lie deeper in one another is rejected
+            before the acceptance test (the judge measures self penetration the same way), m.
         judge: the acceptance test (the judge's ``seed`` setting by default).
     """
 
@@ -64,6 +66,7 @@ class DatagenConfig:
     min_fingers_in_contact: int = 2
     attempts_per_shard: int = 40
     max_shards_per_object: int = 25
+    max_self_penetration_m: float = 0.001
     judge: JudgeConfig = dataclasses.field(default_factory=lambda: JudgeConfig(setting="seed"))
 
     def __post_init__(self):
@@ -73,6 +76,8 @@ class DatagenConfig:
             raise InvalidConfig("in_plane_rotations, attempts_per_shard, max_shards_per_object must be >= 1 and close_steps >= 2")
         if self.min_fingers_in_contact < 1:
             raise InvalidConfig("min_fingers_in_contact must be >= 1")
+        if not self.max_self_penetration_m >= 0:
+            raise InvalidConfig("max_self_penetration_m must be >= 0")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -208,6 +213,8 @@ def generate_shard(sampler: GraspSampler, judge: Judge, seed: np.random.SeedSequ
         t, q, joints, tax = cand
         per_tax[tax] += 1
         g = GraspSet.from_grasps(hand, t, q, joints)
+        if judge.self_penetration(t, q, joints) > sampler.config.max_self_penetration_m:
+            continue  # fingers inside one another: no grasp, whatever the simulation says
         if judge.simulate(g, 0)["success"]:
             accepted.append(g)
             taxes.append(tax)
@@ -355,14 +362,19 @@ def sample_grasps(hand, obj, k: int, attempts: int, seed: int = 0, config: Datag
 
     Candidates that pass the acceptance test are ranked by ε (Q1) at the grasp posture under
     ``judge_config`` (the fc setting by default); the result's ``score`` is that ε and its
-    ``meta`` records attempts, accepted and seconds.
+    ``meta`` records attempts and accepted.
+
+    Returns:
+        (grasps, info): the GraspSet (possibly empty) and a dict with ``attempts``, ``accepted``
+        (how many passed, before keeping ``k``), ``seconds`` and ``taxonomy`` (the taxonomy index
+        of each grasp returned; empty when none was accepted).
     """
     config = config or DatagenConfig()
     t0 = time.perf_counter()
     sampler = GraspSampler(hand, obj, config)
     grasps, taxes, _ = generate_shard(sampler, Judge(hand, obj, config.judge), np.random.SeedSequence([seed]), attempts)
     if len(grasps) == 0:
-        return grasps, {"attempts": attempts, "accepted": 0, "seconds": time.perf_counter() - t0}
+        return grasps, {"attempts": attempts, "accepted": 0, "seconds": time.perf_counter() - t0, "taxonomy": []}
     ranker = Judge(hand, obj, judge_config or JudgeConfig())
     eps = np.array([ranker.static_metrics(grasps, i)["epsilon"] for i in range(len(grasps))])
     order = np.argsort(-eps, kind="stable")[:k]

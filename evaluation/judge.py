@@ -413,6 +413,11 @@ class Judge:
                 depth = max(depth, -d)
         return depth
 
+    def self_penetration(self, wrist_pos, wrist_quat, joints) -> float:
+        """Deepest overlap (m, ≥ 0) between the hand's own links at a posture, as static_metrics measures it."""
+        self.scene.reset(wrist_pos, wrist_quat, joints)
+        return max(0.0, -self.scene.hand_hand_min_distance())
+
     def static_metrics(self, grasps: GraspSet, i: int) -> dict:
         s, cfg = self.scene, self.config
         m = s.model

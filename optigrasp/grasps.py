@@ -194,7 +194,8 @@ class GraspSet:
 
     @classmethod
     def concatenate(cls, sets: list["GraspSet"], meta: dict | None = None) -> "GraspSet":
-        """One set of the grasps of ``sets`` (same hand and joints), in order."""
+        """One set of the grasps of ``sets`` (same hand and joints), in order, with ``meta``
+        (default: empty; the parts' own metas describe the parts, not the whole)."""
         if not sets:
             raise InvalidGraspFile("cannot concatenate an empty list of grasp sets")
         first = sets[0]
@@ -202,7 +203,7 @@ class GraspSet:
             if s.hand != first.hand or s.joint_names != first.joint_names:
                 raise InvalidGraspFile("grasp sets of different hands cannot be concatenated")
         fields = {name: np.concatenate([getattr(s, name) for s in sets]) for name in (*_FLOAT_FIELDS, "score", "status")}
-        return cls(hand=first.hand, joint_names=first.joint_names, meta=dict(meta if meta is not None else first.meta), **fields)
+        return cls(hand=first.hand, joint_names=first.joint_names, meta=dict(meta or {}), **fields)
 
     def save(self, path: str | os.PathLike) -> pathlib.Path:
         """Write the set to ``path`` (.npz, no pickle), atomically. Returns the path written."""

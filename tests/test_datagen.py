@@ -143,6 +143,26 @@ def test_sampling_planner_returns_the_best(allegro):
     assert np.all(np.diff(best.score) <= 0)
 
 
+@pytest.mark.slow
+def test_the_sampler_rejects_fingers_inside_one_another(allegro):
+    """Without the check, 18 of 18 accepted grasps on this cylinder had fingers 5 mm deep in one another."""
+    from optigrasp.objects import load_object
+
+    obj = load_object("cylinder_v00")
+    best, info = sample_grasps(allegro, obj, k=50, attempts=120, seed=1)
+    judge = Judge(allegro, obj)
+    deepest = max(judge.self_penetration(best.wrist_pos[i], best.wrist_quat[i], best.joints[i]) for i in range(len(best)))
+    assert len(best) > 0 and deepest <= DatagenConfig().max_self_penetration_m
+    assert len(info["taxonomy"]) == len(best) and info["accepted"] >= len(best)
+
+
+def test_the_sampler_reports_the_same_keys_when_nothing_is_accepted(allegro):
+    from optigrasp.objects import load_object
+
+    best, info = sample_grasps(allegro, load_object("cylinder_v00"), k=2, attempts=1, seed=0)
+    assert len(best) == 0 and info["taxonomy"] == [] and set(info) == {"attempts", "accepted", "seconds", "taxonomy"}
+
+
 def all_grasps(root):
     ds = GraspDataset(root)
     out = {}

@@ -51,6 +51,8 @@ def test_subset_and_concatenate(grasps):
     both = GraspSet.concatenate([a, b])
     assert len(both) == 5
     np.testing.assert_array_equal(both.joints, grasps.joints[[0, 1, 2, 5, 6]])
+    assert both.meta == {} and a.meta == grasps.meta  # the parts' meta is not the whole's
+    assert GraspSet.concatenate([a, b], meta={"producer": "merge"}).meta == {"producer": "merge"}
 
 
 def _rewrite(path, out, drop=None, replace=None):
