@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from optigrasp.errors import InvalidGrasp
+
 __all__ = ["epsilon_q1", "object_voxels", "points_in_geom", "penetration_volume", "coverage_rate", "diversity"]
 
 
@@ -109,7 +111,7 @@ def coverage_rate(generated_wrist_pos: np.ndarray, positive_wrist_pos: np.ndarra
     positive = np.asarray(positive_wrist_pos, dtype=float).reshape(-1, 3)
     generated = np.asarray(generated_wrist_pos, dtype=float).reshape(-1, 3)
     if len(positive) == 0:
-        raise ValueError("coverage needs at least one positive grasp")
+        raise InvalidGrasp("coverage needs at least one positive grasp")
     if len(generated) == 0:
         return 0.0
     d, _ = cKDTree(generated).query(positive)

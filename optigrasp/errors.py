@@ -23,6 +23,7 @@ __all__ = [
     "RenderUnavailable",
     "CompilerUnavailable",
     "InvalidCheckpoint",
+    "UnknownBody",
 ]
 
 
@@ -90,3 +91,10 @@ class CompilerUnavailable(OptigraspError):
 
 class InvalidCheckpoint(OptigraspError):
     """A model checkpoint that is missing, unreadable, or made for another hand or joint order."""
+
+
+class UnknownBody(OptigraspError, KeyError):
+    """A body name that the hand's kinematic tree does not have; the message lists the bodies."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""

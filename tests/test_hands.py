@@ -141,3 +141,14 @@ def test_batched_pregrasps_equal_the_per_grasp_rule(hand, rng):
         np.testing.assert_allclose(pos[i], p, atol=1e-12)
         np.testing.assert_allclose(quat[i], qq, atol=1e-12)
         np.testing.assert_allclose(joints[i], j, atol=1e-12)
+
+
+def test_errors_reach_users_through_the_hierarchy(allegro):
+    from optigrasp.errors import InvalidGrasp, OptigraspError, UnknownBody
+    from optigrasp.evaluation.metrics import coverage_rate
+
+    with pytest.raises(UnknownBody, match="no body 'wrist'; bodies: ") as e:
+        allegro.tree.body_index("wrist")
+    assert isinstance(e.value, OptigraspError)
+    with pytest.raises(InvalidGrasp, match="at least one positive"):
+        coverage_rate(np.zeros((3, 3)), np.zeros((0, 3)))

@@ -17,7 +17,7 @@ import dataclasses
 import mujoco
 import numpy as np
 
-from optigrasp.errors import UnsupportedHandModel
+from optigrasp.errors import UnknownBody, UnsupportedHandModel
 
 __all__ = ["KinematicTree", "is_below"]
 
@@ -64,7 +64,7 @@ class KinematicTree:
         try:
             return self.body_names.index(name)
         except ValueError:
-            raise KeyError(f"no body {name!r}; bodies: {', '.join(self.body_names)}") from None
+            raise UnknownBody(f"no body {name!r}; bodies: {', '.join(self.body_names)}") from None
 
     @classmethod
     def from_mjmodel(cls, model: mujoco.MjModel, root_body: int) -> "KinematicTree":
