@@ -40,11 +40,13 @@ import os
 import pathlib
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 
 import casadi as ca
 import numpy as np
+from tqdm import tqdm
 
 from optigrasp.contacts import farthest_point_sampling
 from optigrasp.convex import user_cache_dir
@@ -317,10 +319,10 @@ class RefineProblem:
         self.cold_solver = ca.nlpsol("refine", "ipopt", nlp, cold)
         library = None
         if cfg.jit is True:
-            library = _compiled(self.cold_solver, hand.name)
+            library = _compiled(self.cold_solver, f"{hand.name} {'repair' if cfg.lambda_wrench > 0 else 'main'}")
         elif cfg.jit == "auto" and os.environ.get("OPTIGRASP_JIT", "1") != "0":
             try:
-                library = _compiled(self.cold_solver, hand.name)
+                library = _compiled(self.cold_solver, f"{hand.name} {'repair' if cfg.lambda_wrench > 0 else 'main'}")
             except (CompilerUnavailable, OSError) as e:  # no compiler, or no writable cache
                 log.warning("refinement functions stay interpreted (about 15 %% slower per grasp): %s", e)
         self.compiled = library is not None  # whether the functions run as machine code
@@ -468,14 +470,26 @@ def _compiled(solver, label: str = "") -> str:
         if not target.is_file():
             compiler = os.environ.get("CC", "cc")
             if shutil.which(compiler) is None:
-                raise CompilerUnavailable(f"compiling the refinement problem needs a C compiler; {compiler!r} is not on PATH (set CC, or use jit=False)")
+                raise CompilerUnavailable(f"compiling the refinement problem needs a C compiler; {compiler!r} is not on PATH "
+                                          "(set CC, or use RefineConfig(jit=False) / `--set jit=false`)")
             target.parent.mkdir(parents=True, exist_ok=True)  # where it will be kept, before the work
             # a warning, so that the first use does not sit silent for half a minute
-            log.warning("compiling the %s refinement problem (once per hand and configuration, about 25 s; jit=False skips it)", label)
+            log.warning("compiling the %s refinement problem (once per hand and configuration, about 25 s; "
+                        "RefineConfig(jit=False), `optigrasp refine --set jit=false` or OPTIGRASP_JIT=0 skip it)", label)
             built = pathlib.Path(tmp) / "refine_nlp.so"
-            run = subprocess.run([compiler, *JIT_FLAGS, str(source), "-o", str(built), "-lm"], capture_output=True, text=True)
-            if run.returncode != 0:
-                raise CompilerUnavailable(f"{compiler} could not build the refinement problem: {run.stderr.strip()[-500:]}")
+            t0 = time.perf_counter()
+            proc = subprocess.Popen([compiler, *JIT_FLAGS, str(source), "-o", str(built), "-lm"], stdout=subprocess.DEVNULL,
+                                    stderr=subprocess.PIPE, text=True)
+            with tqdm(desc=f"compiling {label}", unit="s", bar_format="{desc}: {elapsed}", disable=not sys.stderr.isatty(), leave=False) as bar:
+                while proc.poll() is None:
+                    try:
+                        proc.wait(timeout=1.0)
+                    except subprocess.TimeoutExpired:
+                        bar.update(1)
+            stderr = proc.stderr.read()
+            if proc.returncode != 0:
+                raise CompilerUnavailable(f"{compiler} could not build the refinement problem: {stderr.strip()[-500:]}")
+            log.warning("compiled the %s refinement problem in %.0f s (kept in %s)", label, time.perf_counter() - t0, target.parent)
             partial = target.with_suffix(f".{os.getpid()}.part")
             shutil.copyfile(built, partial)
             os.replace(partial, target)  # atomic: a concurrent process sees the whole library or none

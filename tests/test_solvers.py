@@ -611,17 +611,24 @@ def test_a_solve_can_be_saved_and_reproduced(allegro_problem, linearized, tmp_pa
 
 
 @pytest.mark.slow
-def test_a_compiled_problem_solves_like_the_interpreted_one(allegro_problem, linearized, monkeypatch):
+def test_a_compiled_problem_solves_like_the_interpreted_one(allegro_problem, linearized, monkeypatch, caplog):
     """jit=True: the compiled functions give bitwise the same iterates; the library is built
-    once and the next problem loads it from the cache, as jit="auto" does when allowed."""
+    once and the next problem loads it from the cache, as jit="auto" does when allowed. The
+    build says once which problem it compiles, how to skip it (in the API's and the command's
+    spelling) and how long it took."""
     import time
 
     from optigrasp.solvers.problem import compiled_problem_dir
 
     pr = allegro_problem
     assert not pr.compiled  # the suite runs with OPTIGRASP_JIT=0 (conftest)
-    compiled = RefineProblem(pr.hand, dataclasses.replace(pr.config, jit=True))
+    with caplog.at_level("WARNING", logger="optigrasp.solvers.problem"):
+        compiled = RefineProblem(pr.hand, dataclasses.replace(pr.config, jit=True))
     assert compiled.compiled
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 2, lines
+    assert lines[0].startswith("compiling the allegro main refinement problem") and "`optigrasp refine --set jit=false`" in lines[0]
+    assert lines[1].startswith("compiled the allegro main refinement problem in ")
     ref, state, p, _ = linearized
     x0 = pr.feasible_slacks(ref._x(state), p)
     lbx, ubx = pr.x_bounds(x0)
