@@ -126,6 +126,8 @@ _PER_GRASP = (
     "self_penetration_mm",
     "epsilon",
     "contact_count",
+    "epsilon_squeezed",
+    "contact_count_squeezed",
     "seconds_simulation",
     "seconds_metrics",
 )
@@ -138,7 +140,11 @@ class JudgeResult:
     ``failure`` is ``""`` for a success, else ``initial_penetration``, ``dropped`` (fc: the
     object moved or turned beyond the thresholds), ``slipped`` (seed) or ``unstable`` (the
     simulation diverged). ``penetration_volume_cm3``
-    is (K, len(voxel_pitches_m)).
+    is (K, len(voxel_pitches_m)). ``epsilon`` and ``contact_count`` are measured at the grasp
+    posture as given; ``epsilon_squeezed`` and ``contact_count_squeezed`` at the squeezed
+    posture the simulation reached (after pregrasp → grasp → squeeze, before the first push;
+    NaN when the grasp was not simulated). Refined grasps stop short of contact by design, so
+    for them the squeezed figures are the ones that describe the grip.
     """
 
     success: np.ndarray
@@ -151,6 +157,8 @@ class JudgeResult:
     self_penetration_mm: np.ndarray
     epsilon: np.ndarray
     contact_count: np.ndarray
+    epsilon_squeezed: np.ndarray
+    contact_count_squeezed: np.ndarray
     seconds_simulation: np.ndarray
     seconds_metrics: np.ndarray
     config: JudgeConfig
@@ -181,6 +189,8 @@ class JudgeResult:
             "penetration_volume_cm3_mean": stat(np.mean, self.penetration_volume_cm3[:, 0]) if k else 0.0,
             "self_penetration_mm_max": stat(np.max, self.self_penetration_mm),
             "epsilon_mean": stat(np.mean, self.epsilon),
+            "epsilon_squeezed_mean": float(np.nanmean(self.epsilon_squeezed)) if np.isfinite(self.epsilon_squeezed).any() else 0.0,
+            "contact_count_squeezed_mean": float(np.nanmean(self.contact_count_squeezed)) if np.isfinite(self.contact_count_squeezed).any() else 0.0,
             "contact_count_mean": stat(np.mean, self.contact_count),
             "seconds_per_grasp": stat(np.mean, self.seconds_simulation + self.seconds_metrics),
             "seconds_simulation_per_grasp": stat(np.mean, self.seconds_simulation),
@@ -318,8 +328,10 @@ class Judge:
         initial = np.array([0, 0, 0, 1.0, 0, 0, 0])
         worst = (0.0, 0.0)
         self._set_gravity(False)
-        for direction in FORCE_DIRECTIONS:
+        for k, direction in enumerate(FORCE_DIRECTIONS):
             self._approach(grasps, i)
+            if k == 0:
+                self._squeezed()
             s.data.xfrc_applied[s.object_body, :3] = cfg.force_over_mass * mass * direction
             ok = True
             for _ in range(cfg.hold_chunks):
@@ -349,6 +361,7 @@ class Judge:
         s, cfg = self.scene, self.config
         self._set_gravity(False)
         self._approach(grasps, i)
+        self._squeezed()
         before = self._object_in_hand()
 
         def holding() -> tuple[bool, float, float]:
@@ -418,25 +431,44 @@ class Judge:
         self.scene.reset(wrist_pos, wrist_quat, joints)
         return max(0.0, -self.scene.hand_hand_min_distance())
 
-    def static_metrics(self, grasps: GraspSet, i: int) -> dict:
+    def _contacts_here(self) -> tuple[list, float]:
+        """Hand–object contacts within ``contact_distance_m`` of the current state, and the hand's
+        self penetration; the state itself is left as it was (only derived quantities change)."""
         s, cfg = self.scene, self.config
         m = s.model
-        t, q, th = grasps.wrist_pos[i], grasps.wrist_quat[i], grasps.joints[i]
         m.geom_margin[self._object_margin] = cfg.contact_distance_m
         m.geom_gap[self._object_margin] = cfg.contact_distance_m
         try:
-            s.reset(t, q, th)
+            mujoco.mj_forward(m, s.data)
             contacts = s.hand_object_contacts()
             self_pen = max(0.0, -s.hand_hand_min_distance())
         finally:
             m.geom_margin[self._object_margin] = 0.0
             m.geom_gap[self._object_margin] = 0.0
-        mj_depth = max([0.0] + [-c[1] for c in contacts])
+            mujoco.mj_forward(m, s.data)
+        return contacts, self_pen
+
+    def _grip(self, contacts) -> tuple[float, int]:
+        """(ε, links in contact) of contacts from :meth:`_contacts_here`."""
+        s, cfg = self.scene, self.config
         near = [c for c in contacts if c[1] < cfg.contact_distance_m]
-        links = sorted({c[0] for c in near})
         points, normals = link_contacts(near, cfg.contact_distance_m)
         centre = s.data.xipos[s.object_body].copy()
         eps = epsilon_q1(np.array(points), np.array(normals), centre, cfg.q1_friction_scale * cfg.friction[0], cfg.q1_cone_edges) if points else 0.0
+        return eps, len({c[0] for c in near})
+
+    def _squeezed(self) -> None:
+        """Record ε and the links in contact at the squeezed posture the simulation reached."""
+        eps, links = self._grip(self._contacts_here()[0])
+        self._at_squeeze = {"epsilon_squeezed": eps, "contact_count_squeezed": float(links)}
+
+    def static_metrics(self, grasps: GraspSet, i: int) -> dict:
+        s, cfg = self.scene, self.config
+        t, q, th = grasps.wrist_pos[i], grasps.wrist_quat[i], grasps.joints[i]
+        s.reset(t, q, th)
+        contacts, self_pen = self._contacts_here()
+        mj_depth = max([0.0] + [-c[1] for c in contacts])
+        eps, links = self._grip(contacts)
         poses = self.hand.geom_poses(t, q, th)
         volumes = [penetration_volume(self.hand, poses, self.voxels(p), p) * 1e6 for p in cfg.voxel_pitches_m]
         return {
@@ -445,23 +477,26 @@ class Judge:
             "penetration_volume_cm3": volumes,
             "self_penetration_mm": 1e3 * self_pen,
             "epsilon": eps,
-            "contact_count": len(links),
+            "contact_count": links,
         }
 
     # ------------------------------------------------------------------ entry
 
     def simulate(self, grasps: GraspSet, i: int) -> dict:
-        """The verdict of grasp ``i`` alone: initial penetration check, then the setting's test."""
+        """The verdict of grasp ``i`` alone: initial penetration check, then the setting's test
+        (with ε and the links in contact at the squeezed posture it reached; NaN if not simulated)."""
+        self._at_squeeze = {"epsilon_squeezed": np.nan, "contact_count_squeezed": np.nan}
         if self._initial_penetration(grasps, i):
-            return {"success": False, "failure": "initial_penetration", "object_translation_m": np.nan, "object_rotation_deg": np.nan}
+            return {"success": False, "failure": "initial_penetration", "object_translation_m": np.nan, "object_rotation_deg": np.nan, **self._at_squeeze}
         try:
             ok, dt, da = (self._fc_test if self.config.setting == "fc" else self._seed_test)(grasps, i)
         except _Unstable:
-            return {"success": False, "failure": "unstable", "object_translation_m": np.nan, "object_rotation_deg": np.nan}
+            return {"success": False, "failure": "unstable", "object_translation_m": np.nan, "object_rotation_deg": np.nan,
+                    "epsilon_squeezed": np.nan, "contact_count_squeezed": np.nan}
         finally:
             self.scene.data.xfrc_applied[:] = 0.0
         failure = "" if ok else ("dropped" if self.config.setting == "fc" else "slipped")
-        return {"success": ok, "failure": failure, "object_translation_m": dt, "object_rotation_deg": da}
+        return {"success": ok, "failure": failure, "object_translation_m": dt, "object_rotation_deg": da, **self._at_squeeze}
 
     def judge_one(self, grasps: GraspSet, i: int) -> dict:
         t0 = time.perf_counter()

@@ -163,6 +163,8 @@ def _load_grasps(path: str, hand_name: str | None):
 
 
 def _cmd_eval(args) -> int:
+    import numpy as np
+
     from optigrasp.evaluation.judge import JudgeConfig, judge
 
     grasps, hand = _load_grasps(args.grasps, args.hand)
@@ -175,16 +177,18 @@ def _cmd_eval(args) -> int:
         print(json.dumps(dict(summary, results=str(out_path))))
         return 0
     print(f"{len(grasps)} grasps of {hand.name} on {obj_spec} ({args.setting} setting)")
-    print(f"{'#':>4} {'ok':>3} {'fail':>20} {'move mm':>8} {'turn °':>7} {'pen mm':>7} {'vol cm³':>8} {'self mm':>8} {'eps':>6} {'links':>5}")
+    print(f"{'#':>4} {'ok':>3} {'fail':>20} {'move mm':>8} {'turn °':>7} {'pen mm':>7} {'vol cm³':>8} {'self mm':>8} {'eps*':>6} {'links*':>6}")
     for i in range(len(result)):
+        links = result.contact_count_squeezed[i]
         print(
             f"{i:4d} {'yes' if result.success[i] else 'no':>3} {result.failure[i]:>20} {1e3 * result.object_translation_m[i]:8.1f} "
             f"{result.object_rotation_deg[i]:7.1f} {result.penetration_depth_mm[i]:7.2f} {result.penetration_volume_cm3[i, 0]:8.3f} "
-            f"{result.self_penetration_mm[i]:8.2f} {result.epsilon[i]:6.3f} {result.contact_count[i]:5d}"
+            f"{result.self_penetration_mm[i]:8.2f} {result.epsilon_squeezed[i]:6.3f} {'—' if np.isnan(links) else int(links):>6}"
         )
+    print("* at the squeezed posture the simulation reached (before the first push); pen, vol and self at the grasp posture")
     print(
         f"success {100 * summary['success_rate']:.1f} %; penetration max {summary['penetration_depth_mm_max']:.2f} mm, "
-        f"mean {summary['penetration_depth_mm_mean']:.2f} mm; ε mean {summary['epsilon_mean']:.3f}; "
+        f"mean {summary['penetration_depth_mm_mean']:.2f} mm; ε* mean {summary['epsilon_squeezed_mean']:.3f}; "
         f"{summary['seconds_per_grasp']:.2f} s per grasp"
     )
     print(f"per-grasp results: {out_path}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 import subprocess
@@ -273,3 +274,17 @@ def test_link_contacts_average_per_link_and_keep_opposed_contacts():
     np.testing.assert_allclose(points[0], [0.001, 0, 0.01])
     np.testing.assert_allclose(normals[0], up)
     np.testing.assert_allclose(np.stack(normals[1:]), [down, up])
+
+
+def test_grip_figures_at_the_squeezed_posture(sphere_case, sphere_judge):
+    """A refined grasp stops short of contact: at the grasp posture it touches little; the
+    squeeze the simulation reaches closes the fingers onto the object."""
+    hand, obj, grasps = sphere_case
+    g = grasps.subset([0])
+    opened = GraspSet.from_grasps(hand, g.wrist_pos, g.wrist_quat, hand.pregrasp_joints(g.joints))
+    opened = dataclasses.replace(opened, squeeze_joints=g.squeeze_joints)
+    r = sphere_judge(opened)
+    assert r.contact_count_squeezed[0] >= 3 and r.epsilon_squeezed[0] > 0
+    assert r.contact_count[0] < r.contact_count_squeezed[0]
+    far = sphere_judge(moved(g, [0.3, 0, 0]))
+    assert far.contact_count_squeezed[0] == 0 and far.epsilon_squeezed[0] == 0.0
