@@ -10,7 +10,7 @@ import pytest
 from optigrasp.dataset import GraspDataset, shard_path
 from optigrasp.errors import InvalidDataset
 from optigrasp.evaluation import datagen
-from optigrasp.evaluation.datagen import DatagenConfig, GraspSampler, run_datagen, sample_grasps
+from optigrasp.evaluation.datagen import DatagenConfig, GraspSampler, object_seed, run_datagen, sample_grasps
 from optigrasp.evaluation.judge import Judge, JudgeConfig
 
 CFG = DatagenConfig(attempts_per_shard=10, max_shards_per_object=3)
@@ -251,3 +251,18 @@ def test_a_dataset_shard_reads_as_a_grasp_file():
     g = GraspSet.load(root / "shards" / obj / "0000.npz")
     assert g.hand == "leap" and g.joint_names == ds.joint_names
     np.testing.assert_array_equal(g.joints, ds.load_shard(obj, 0).grasps.joints)
+
+
+def test_no_grasp_is_repeated_across_shards(reference):
+    """Every shard draws its own attempts: "duplicates nothing" across the shards of an object."""
+    root, _ = reference
+    ds = GraspDataset(root)
+    with_grasps = 0
+    for obj in ds.objects:
+        shards = [ds.load_shard(obj, k) for k in ds.shard_indices(obj)]
+        with_grasps = max(with_grasps, sum(len(s.grasps) > 0 for s in shards))
+        rows = np.concatenate([np.hstack([s.grasps.wrist_pos, s.grasps.joints]) for s in shards])
+        assert len(np.unique(rows.round(9), axis=0)) == len(rows)
+    assert with_grasps >= 2  # some object has grasps in several shards, or this would check nothing
+    seeds = {object_seed(7, "x", k).generate_state(2).tobytes() for k in range(5)}
+    assert len(seeds) == 5

@@ -288,3 +288,94 @@ def test_grip_figures_at_the_squeezed_posture(sphere_case, sphere_judge):
     assert r.contact_count[0] < r.contact_count_squeezed[0]
     far = sphere_judge(moved(g, [0.3, 0, 0]))
     assert far.contact_count_squeezed[0] == 0 and far.epsilon_squeezed[0] == 0.0
+
+
+def test_the_protocol_constants():
+    """docs/protocol.md §1: the fc setting's scene, pushes and thresholds."""
+    from optigrasp.evaluation.judge import FORCE_DIRECTIONS
+
+    c = JudgeConfig()
+    assert (c.timestep, c.friction, c.condim, c.impratio, c.noslip_iterations) == (0.004, (0.6, 0.02), 4, 10.0, 2)
+    assert (c.hand_solref, c.hand_solimp, c.actuator_kp, c.object_mass_kg) == ((0.005, 1.0), (0.5, 0.99, 0.0001), 5.0, 0.1)
+    assert (c.interp_steps, c.physics_steps_per_interp, c.force_over_mass, c.hold_chunks, c.physics_steps_per_chunk) == (10, 10, 10.0, 10, 50)
+    assert (c.max_translation_m, c.max_rotation_deg, c.max_initial_penetration_m) == (0.05, 15.0, 0.01)
+    assert sorted(map(tuple, FORCE_DIRECTIONS.tolist())) == sorted(
+        [(s * float(i == k), s * float(j == k), s * float(l == k)) for k in range(3) for s in (-1.0, 1.0) for i, j, l in [(0, 1, 2)]]
+    )
+
+
+def test_an_object_that_slides_7_cm_fails(sphere_case):
+    """A push alone (the hand far away) for 30 steps moves the 0.1 kg object ½·10 m/s²·(0.12 s)² = 7.2 cm:
+    beyond the 5 cm limit; a 10 cm limit would let it pass."""
+    hand, obj, grasps = sphere_case
+    far = moved(grasps.subset([0]), [0.3, 0, 0])
+    short = dict(hold_chunks=1, physics_steps_per_chunk=30)
+    r = Judge(hand, obj, JudgeConfig(**short))(far)
+    assert not r.success[0] and r.failure[0] == "dropped"
+    assert 0.06 < r.object_translation_m[0] < 0.08
+    assert Judge(hand, obj, JudgeConfig(max_translation_m=0.1, **short))(far).success[0]
+
+
+def test_a_successful_grasp_is_pushed_in_all_six_directions(sphere_case, monkeypatch):
+    hand, obj, grasps = sphere_case
+    j = Judge(hand, obj)
+    pushes = []
+    original = j._approach
+
+    def counting(g, i):
+        original(g, i)
+        pushes.append(1)
+
+    monkeypatch.setattr(j, "_approach", counting)
+    assert j(grasps.subset([0])).success[0]
+    assert len(pushes) == 6
+
+
+def test_diversity_and_coverage_against_known_answers(allegro):
+    # joints 0, 1, 2 (rad) on every joint: each joint's std is sqrt(2/3)
+    th = np.repeat(np.array([[0.0], [0.1], [0.2]]), allegro.n_joints, axis=1)
+    t = np.array([[0.0, 0, 0], [0.01, 0, 0], [0.02, 0, 0]])
+    g = GraspSet.from_grasps(allegro, t, np.tile([1.0, 0, 0, 0], (3, 1)), th)
+    d = diversity(g)
+    assert d["joint_std_mean_rad"] == pytest.approx(0.1 * np.sqrt(2 / 3), rel=1e-12)
+    # every feature moves with one parameter: one principal component explains everything
+    assert d["pca_cumulative_explained_variance"][0] == pytest.approx(1.0, abs=1e-9)
+    positive = np.zeros((1, 3))
+    assert coverage_rate(np.array([[0.0199, 0, 0]]), positive) == 1.0
+    assert coverage_rate(np.array([[0.0201, 0, 0]]), positive) == 0.0
+    assert coverage_rate(np.array([[0.0201, 0, 0]]), positive, radius=0.03) == 1.0
+
+
+def test_the_squeeze_closes_every_closing_joint_by_ten_degrees(allegro):
+    th = allegro.clip_joints(allegro.open_posture + 0.3 * allegro.closing)
+    delta = allegro.squeeze_joints(th) - th
+    room = (th + np.radians(10) * allegro.closing >= allegro.joint_lower) & (th + np.radians(10) * allegro.closing <= allegro.joint_upper)
+    assert room.sum() >= 8
+    np.testing.assert_allclose(delta[room], np.radians(10) * allegro.closing[room], atol=1e-12)
+
+
+def test_export_writes_position_then_wxyz_and_replays_in_mujoco(sphere_case, tmp_path):
+    """qpos[:7] is the wrist position then the wxyz quaternion: set as a free joint's qpos, the
+    hand's bodies land where optigrasp's kinematics put them; the files read back to the grasps."""
+    import mujoco
+
+    hand, _, grasps = sphere_case
+    paths = export_dexgraspbench(grasps, "objects/sphere", tmp_path)
+    m = hand.mjmodel
+    data = mujoco.MjData(m)
+    for i in (0, 5):
+        d = dict(np.load(paths[i], allow_pickle=False))
+        qpos = d["grasp_qpos"]
+        np.testing.assert_array_equal(qpos[:3], grasps.wrist_pos[i])
+        np.testing.assert_array_equal(qpos[3:7], grasps.wrist_quat[i])
+        assert abs(grasps.wrist_quat[i][0]) < 0.99  # a rotation that tells wxyz from xyzw
+        data.qpos[:] = qpos
+        mujoco.mj_kinematics(m, data)
+        fk = hand.forward_kinematics(grasps.wrist_pos[i], grasps.wrist_quat[i], grasps.joints[i])
+        name = hand.body_names[hand.fingertips[0]]
+        np.testing.assert_allclose(data.xpos[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)], fk[name][:3, 3], atol=1e-9)
+        back = GraspSet(hand=hand.name, joint_names=hand.joint_names, wrist_pos=qpos[None, :3], wrist_quat=qpos[None, 3:7],
+                        joints=qpos[None, 7:], pregrasp_wrist_pos=d["pregrasp_qpos"][None, :3], pregrasp_wrist_quat=d["pregrasp_qpos"][None, 3:7],
+                        pregrasp_joints=d["pregrasp_qpos"][None, 7:], squeeze_joints=d["squeeze_qpos"][None, 7:], score=[0.0], status=["ok"])
+        for f in ("wrist_pos", "wrist_quat", "joints", "pregrasp_wrist_pos", "pregrasp_wrist_quat", "pregrasp_joints", "squeeze_joints"):
+            np.testing.assert_array_equal(getattr(back, f)[0], getattr(grasps, f)[i])

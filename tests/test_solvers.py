@@ -809,3 +809,25 @@ def test_ctrl_c_stops_a_one_worker_refinement():
     r = subprocess.run([sys.executable, "-c", _INTERRUPT_SCRIPT, str(JUDGE_CASES)], capture_output=True, text=True, timeout=300)
     assert r.returncode == 130, (r.stdout, r.stderr[-2000:])
     assert r.stdout.strip() == "interrupted"
+
+
+def test_the_contact_energy_counts_distance_above_the_configured_threshold(allegro_problem, linearized):
+    """The hinge's bend sits at config.contact_threshold_m (2 cm): slacks of max(0, d − 2 cm)
+    meet the contact-energy rows exactly, and 1 mm less slack on a point farther than 2 cm
+    violates its row by 1 mm."""
+    pr = allegro_problem
+    assert pr.config.contact_threshold_m == 0.02
+    _, _, p, x = linearized
+    d = np.array(pr.terms["contact_distance"](x, p)).ravel()
+    n, nc = pr.n_joints, pr.n_contacts
+    x = x.copy()
+    x[6 + n : 6 + n + nc] = np.maximum(0.0, d - 0.02)
+    rows = pr.rows["contact_energy"]
+    g = np.array(pr.terms["constraints"](x, p)).ravel()[rows]
+    short = np.maximum(0.0, pr.lbg[rows] - g)
+    assert short.max() < 1e-12
+    far = int(np.argmax(d))
+    assert d[far] > 0.021
+    x[6 + n + far] -= 0.001
+    g = np.array(pr.terms["constraints"](x, p)).ravel()[rows]
+    assert np.max(pr.lbg[rows] - g) == pytest.approx(0.001, abs=1e-9)
