@@ -1,9 +1,14 @@
 """Judge benchmark: seconds per judged grasp on one core, the share spent in simulation vs
-metrics, and agreement with DexGraspBench's verdicts on the reference grasps.
+metrics, and agreement with DexGraspBench's verdicts on the reference grasps and on the
+calibration set.
 
-    python benchmarks/bench_judge.py [--cases DIR] [--json]
+    python benchmarks/bench_judge.py [--cases DIR] [--no-calibration] [--workers 2] [--json]
 
 DIR defaults to tests/data/judge-cases (DexGraspBench reference grasps shipped with the tests).
+Its ``calibration/`` folder holds 240 harder Allegro grasps on 8 validation objects (coarse,
+refined, and refined then nudged) with DexGraspBench's verdicts (its README says how they were
+made): agreement overall, by kind and per object, the confusion, and each disagreement split
+into *near the threshold* (the judge that failed the grasp saw < 20° and < 65 mm) and *gross*.
 """
 
 import os
@@ -22,6 +27,8 @@ import numpy as np
 def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--cases", type=pathlib.Path, default=pathlib.Path(__file__).resolve().parents[1] / "tests" / "data" / "judge-cases")
+    parser.add_argument("--no-calibration", action="store_true", help="skip the 240 calibration grasps")
+    parser.add_argument("--workers", type=int, default=1, help="processes for the calibration grasps")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
@@ -52,8 +59,9 @@ def main() -> int:
                 row["agreement_with_dexgraspbench"] = float(np.mean(r.success == want))
                 row["dexgraspbench_rate"] = reference[case]["rate"]
             rows[f"{case}/{setting}"] = row
+    calibration = None if args.no_calibration else calibration_agreement(args.cases / "calibration", hand, args.workers)
     if args.json:
-        print(json.dumps({"cases": rows, "provenance": provenance()}))
+        print(json.dumps({"cases": rows, "calibration": calibration, "provenance": provenance()}))
         return 0
     print("judge, one core:")
     for name, row in rows.items():
@@ -62,8 +70,51 @@ def main() -> int:
             f"  {name:22s} {row['seconds_per_grasp']:.3f} s/grasp, {100 * row['simulation_share']:.0f} % simulation, "
             f"success {100 * row['success_rate']:.1f} %{extra}"
         )
+    if calibration is not None:
+        c = calibration
+        print(f"calibration ({c['grasps']} grasps, {len(c['per_object'])} objects): agreement {100 * c['agreement']:.1f} %, "
+              f"DexGraspBench success / project failure {c['dgb_success_project_fail']}, the other way {c['dgb_fail_project_success']}; "
+              f"disagreements near the threshold {c['near_threshold']}, gross {c['gross']}")
+        print("  by kind: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in c["by_kind"].items()))
+        print("  per object: " + ", ".join(f"{k} {100 * v:.0f} %" for k, v in c["per_object"].items()))
     print(f"commit {provenance()['commit']}")
     return 0
+
+
+def calibration_agreement(folder: pathlib.Path, hand, workers: int) -> dict:
+    from optigrasp import GraspSet
+    from optigrasp.evaluation.judge import judge
+    from optigrasp.objects import load_object
+
+    verdicts = json.loads((folder / "verdicts.json").read_text())
+    agree, kinds, near, gross, dgb_only, project_only, per_object, n = [], [], 0, 0, 0, 0, {}, 0
+    for name, entry in verdicts["objects"].items():
+        grasps = GraspSet.load(folder / entry["grasps"])
+        r = judge(hand, load_object(name), grasps, workers=workers)
+        want = np.array(entry["success"], dtype=bool)
+        same = r.success == want
+        agree.extend(same.tolist())
+        kinds.extend(entry["kind"])
+        per_object[name] = float(same.mean())
+        for i in np.flatnonzero(~same):
+            if want[i]:
+                dgb_only += 1
+                mm, deg = 1e3 * r.object_translation_m[i], r.object_rotation_deg[i]
+            else:
+                project_only += 1
+                mm, deg = entry["object_translation_mm"][i], entry["object_rotation_deg"][i]
+            if np.isfinite(mm) and np.isfinite(deg) and mm < 65 and deg < 20:
+                near += 1
+            else:
+                gross += 1
+        n += len(grasps)
+    agree, kinds = np.array(agree), np.array(kinds)
+    return {
+        "grasps": n, "agreement": float(agree.mean()),
+        "by_kind": {k: float(agree[kinds == k].mean()) for k in ("coarse", "refined", "perturbed")},
+        "per_object": per_object, "dgb_success_project_fail": dgb_only, "dgb_fail_project_success": project_only,
+        "near_threshold": near, "gross": gross, "dexgraspbench": {k: verdicts.get(k) for k in ("dexgraspbench_commit", "mujoco", "setting")},
+    }
 
 
 if __name__ == "__main__":
