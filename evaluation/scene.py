@@ -50,6 +50,11 @@ class GraspScene:
         opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
         opt.impratio = config.impratio
         opt.noslip_iterations = config.noslip_iterations
+        # DexGraspBench runs MuJoCo 3.3.2, where multi-point convex collision (multiccd) and
+        # constraint islands were off by default; MuJoCo 4 turns both on. Off here, the judge
+        # agrees with DexGraspBench on 92.5 % of the 240 calibration grasps instead of 88.8 %
+        # (benchmarks/bench_judge.py; with MuJoCo 3.3.2 itself: 92.9 %).
+        opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MULTICCD | mujoco.mjtDisableBit.mjDSBL_ISLAND
         if gravity:
             opt.gravity = [0.0, 0.0, -config.gravity]
         else:

@@ -379,3 +379,22 @@ def test_export_writes_position_then_wxyz_and_replays_in_mujoco(sphere_case, tmp
                         pregrasp_joints=d["pregrasp_qpos"][None, 7:], squeeze_joints=d["squeeze_qpos"][None, 7:], score=[0.0], status=["ok"])
         for f in ("wrist_pos", "wrist_quat", "joints", "pregrasp_wrist_pos", "pregrasp_wrist_quat", "pregrasp_joints", "squeeze_joints"):
             np.testing.assert_array_equal(getattr(back, f)[0], getattr(grasps, f)[i])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["box_v00", "cylinder_v00"])
+def test_agrees_with_dexgraspbench_on_borderline_grasps_of_single_piece_objects(name):
+    """Calibration grasps (coarse, refined, nudged) on objects whose collision geometry is one
+    hull in both judges: the verdicts match DexGraspBench's (MuJoCo 3.3.2's collision defaults)."""
+    import mujoco
+
+    from optigrasp.hands import load_hand
+    from optigrasp.objects import load_object
+
+    entry = json.loads((CASES / "calibration" / "verdicts.json").read_text())["objects"][name]
+    grasps = GraspSet.load(CASES / "calibration" / entry["grasps"])
+    j = Judge(load_hand("allegro"), load_object(name))
+    flags = j.scene.model.opt.disableflags
+    assert flags & mujoco.mjtDisableBit.mjDSBL_MULTICCD and flags & mujoco.mjtDisableBit.mjDSBL_ISLAND
+    r = j(grasps)
+    assert np.mean(r.success == np.array(entry["success"])) >= 0.95
