@@ -20,8 +20,8 @@ The stages, each timed (``grasps.meta["seconds"]``):
 6. **verify**: each refined grasp replayed in MuJoCo against the cloud's geometry
    (``verify="mujoco"``, the fc protocol), or not (``verify=None``).
 
-Candidates go through refine and verify in chunks of ``num_grasps``, best prior samples first,
-until ``num_grasps`` distinct grasps are verified, the candidates run out, or ``time_budget_s``
+Candidates go through refine and verify in chunks (the first of ``num_grasps``, later ones sized
+by the grasps still missing and the share verified so far), until ``num_grasps`` distinct grasps are verified, the candidates run out, or ``time_budget_s``
 has passed (the chunk under way finishes). The grasps returned are ranked: verified first, then
 refinement status ok, then by grip residual (``score`` = −grip residual); a grasp whose wrist
 lies within ``duplicate_m`` and ``duplicate_deg`` of a better one is dropped. Status of each:
@@ -197,7 +197,14 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     while done < len(candidates):
         if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s and chunks:
             break
-        chunk = candidates.subset(np.arange(done, min(len(candidates), done + int(num_grasps))))
+        # the first chunk holds num_grasps candidates; later ones what the shortfall needs at the
+        # share of candidates verified so far (at least a quarter), so no more are refined and
+        # replayed than the grasps still missing call for
+        size = int(num_grasps)
+        if verify == "mujoco" and done:
+            share = max(0.25, verified / done)
+            size = int(np.ceil((int(num_grasps) - verified) / share))
+        chunk = candidates.subset(np.arange(done, min(len(candidates), done + max(1, size))))
         done += len(chunk)
         t0 = time.perf_counter()
         if refine == "nlp":
