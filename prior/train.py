@@ -143,9 +143,8 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
     settings_path = out / "settings.json"
     if settings_path.is_file():
         before = json.loads(settings_path.read_text())
-        if {k: v for k, v in before.items() if k != "train"} != {k: v for k, v in settings.items() if k != "train"} or \
-                {k: v for k, v in before["train"].items() if k != "epochs"} != {k: v for k, v in settings["train"].items() if k != "epochs"}:
-            raise InvalidConfig(f"{out}: holds a run with other settings ({settings_path}); use another --out")
+        if before != settings:  # the learning-rate schedule spans the epochs: they must match too
+            raise InvalidConfig(f"{out}: holds a run with other settings ({settings_path}); use another --out, or the same settings to resume it")
     from optigrasp.dataset import write_json_atomic
 
     write_json_atomic(settings_path, settings)
@@ -196,7 +195,7 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
             sched.step()
             for n in LOSS_NAMES:
                 sums[n] += losses[n].item() * len(idx)
-            bar.set_postfix(loss=f"{float(loss):.3f}")
+            bar.set_postfix(loss=f"{loss.item():.3f}")
         train_losses = {n: v / len(train_set) for n, v in sums.items()}
         train_losses["total"] = sum(config.weight(n) * train_losses[n] for n in LOSS_NAMES)
         val = evaluate(model, hand_points, codec, val_set, config, train.seed)

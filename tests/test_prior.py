@@ -225,3 +225,42 @@ def test_bad_configs_are_refused():
     with pytest.raises(InvalidConfig, match="latent"):
         CVAEConfig(latent=0)
     assert dataclasses.replace(CVAEConfig(), latent=8).latent == 8
+
+
+@pytest.mark.slow
+def test_training_resumes_where_it_stopped_and_ships_a_loadable_checkpoint(tmp_path, allegro, monkeypatch):
+    """A run killed during its second epoch and started again with the same command ends with
+    the weights of a run that was never stopped."""
+    import pathlib
+
+    from optigrasp.prior import train as training
+
+    dataset = pathlib.Path(__file__).resolve().parents[1] / "assets" / "datasets" / "allegro"
+    config = CVAEConfig(width=32, object_features=32, n_points=128, n_basis=64)
+    train = training.TrainConfig(epochs=2, batch_size=128, fraction=0.02, threads=1, kl_warmup_epochs=1)
+    evaluate, calls = training.evaluate, []
+
+    def killed_in_epoch_two(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return evaluate(*args, **kwargs)
+
+    monkeypatch.setattr(training, "evaluate", killed_in_epoch_two)
+    with pytest.raises(KeyboardInterrupt):
+        training.train_cvae(allegro, dataset, tmp_path / "a", config, train, progress=False)
+    assert len((tmp_path / "a" / "log.jsonl").read_text().splitlines()) == 1
+    monkeypatch.setattr(training, "evaluate", evaluate)
+    path = training.train_cvae(allegro, dataset, tmp_path / "a", config, train, progress=False)
+    assert len((tmp_path / "a" / "log.jsonl").read_text().splitlines()) == 2
+    once = training.train_cvae(allegro, dataset, tmp_path / "b", config, train, progress=False)
+    a, b = torch.load(path, weights_only=True), torch.load(once, weights_only=True)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    prior = GraspPrior.load(allegro, path)
+    sidecar = json.loads(path.with_suffix(".json").read_text())
+    assert sidecar["hand"] == "allegro" and sidecar["latent"] == 4 and sidecar["encoder"] == "bps" and len(sidecar["dataset_hash"]) == 64
+    assert set(sidecar["final_val_losses"]) >= set(LOSS_NAMES)
+    assert len(prior.sample(blob_cloud()[0], 3)) == 3
+    with pytest.raises(InvalidConfig, match="other settings"):
+        training.train_cvae(allegro, dataset, tmp_path / "a", dataclasses.replace(config, latent=2), train, progress=False)
