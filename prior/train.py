@@ -148,6 +148,7 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
     from optigrasp.dataset import write_json_atomic
 
     write_json_atomic(settings_path, settings)
+    started = provenance()  # the code the run started with (a resumed run: the code of this sitting)
     ts_path = out / "trainset.npz"
     if ts_path.is_file():
         ts = TrainingSet.load(ts_path)
@@ -217,6 +218,6 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
                           "rotation": "6-D (first two columns)", "joints": "[-1, 1] by the hand's limits"},
         "dataset": str(dataset_dir), "dataset_hash": settings["dataset_hash"], "dataset_grasps": int(len(ts)),
         "train_objects": int(len(train_set.objects)), "val_objects": int(len(val_set.objects)),
-        "final_val_losses": val, "command": command, "provenance": provenance(),
+        "final_val_losses": val, "command": command, "provenance": started,
     }
     return save_checkpoint(out / f"{KIND}_{hand.name}.pt", model.state_dict(), sidecar)
