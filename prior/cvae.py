@@ -192,17 +192,33 @@ class GraspCVAE(nn.Module):
         return self.decode(f, z), mu, logvar
 
 
+MAX_KEY_POINTS = 160  # collision-geom key points kept for the losses (Allegro has 144, LEAP 744)
+
+
 class HandPoints(nn.Module):
-    """Points fixed on the hand for the losses: contact candidates, then collision-geom key points."""
+    """Points fixed on the hand for the losses: contact candidates, then collision-geom key points.
+
+    A hand with more than ``MAX_KEY_POINTS`` key points (mesh hulls) keeps that many, chosen by
+    farthest point sampling at the open posture: the losses cost in proportion to the points.
+    """
 
     def __init__(self, hand):
         super().__init__()
         cc = hand.contact_candidates
-        bodies, local, radius = [cc.body], [cc.pos], [np.zeros(len(cc))]
+        kb, kl, kr = [], [], []
         for g in hand.geoms:
-            bodies.append(np.full(len(g.key_points), g.body))
-            local.append(g.key_points @ g.rot.T + g.pos)
-            radius.append(np.full(len(g.key_points), g.radius))
+            kb.append(np.full(len(g.key_points), g.body))
+            kl.append(g.key_points @ g.rot.T + g.pos)
+            kr.append(np.full(len(g.key_points), g.radius))
+        kb, kl, kr = np.concatenate(kb), np.concatenate(kl), np.concatenate(kr)
+        if len(kb) > MAX_KEY_POINTS:
+            from optigrasp.prior.frames import farthest_point_indices
+
+            poses = hand.body_poses(np.zeros(3), np.array([1.0, 0, 0, 0]), hand.open_posture)
+            world = np.einsum("kij,kj->ki", poses[kb, :3, :3], kl) + poses[kb, :3, 3]
+            keep = np.sort(farthest_point_indices(world, MAX_KEY_POINTS))
+            kb, kl, kr = kb[keep], kl[keep], kr[keep]
+        bodies, local, radius = [cc.body, kb], [cc.pos, kl], [np.zeros(len(cc)), kr]
         self.n_contact = len(cc)
         self.kin = hand.torch_kinematics()
         self.register_buffer("bodies", torch.tensor(np.concatenate(bodies), dtype=torch.long), persistent=False)
