@@ -377,9 +377,19 @@ def _cmd_train(args) -> int:
     hand = load_hand(args.hand)
     dataset = args.dataset or str(__import__("optigrasp.assets", fromlist=["path"]).path("datasets", hand.name))
     command = "optigrasp " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and sys.argv[0].endswith("optigrasp") else None
-    config = CVAEConfig(encoder=args.encoder, latent=args.latent)
-    train = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed, fraction=args.fraction, threads=args.threads)
-    path = train_cvae(hand, dataset, args.out, config, train, progress=sys.stderr.isatty(), command=command)
+    weights = dict(CVAEConfig().weights)
+    for item in args.weight:
+        name, eq, value = item.partition("=")
+        try:
+            weights[name] = float(value) if eq else float("nan")
+        except ValueError:
+            weights[name] = float("nan")
+        if weights[name] != weights[name]:
+            raise _usage_error(f"train: --weight takes NAME=NUMBER; got {item!r}")
+    config = CVAEConfig(encoder=args.encoder, latent=args.latent, weights=tuple(weights.items()))
+    train = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed, fraction=args.fraction, threads=args.threads,
+                        kl_warmup_epochs=args.kl_warmup_epochs)
+    path = train_cvae(hand, dataset, args.out, config, train, progress=sys.stderr.isatty(), command=command, init=args.init)
     print(f"checkpoint {path} (sidecar {path.with_suffix('.json')})")
     return 0
 
@@ -502,6 +512,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--encoder", choices=["bps", "pointnet"], default="bps")
     p.add_argument("--latent", type=_positive_int, default=4)
     p.add_argument("--threads", type=_positive_int, default=2)
+    p.add_argument("--weight", action="append", default=[], metavar="LOSS=W", help="a loss weight (kl, hand, joint, contact_h2o, contact_o2h, penetration); repeatable")
+    p.add_argument("--init", help="start from the weights of this CVAE checkpoint (fine-tuning)")
+    p.add_argument("--kl-warmup-epochs", type=int, default=5, help="epochs over which the KL weight ramps up (0 when fine-tuning)")
     p.set_defaults(func=_cmd_train)
     return parser
 

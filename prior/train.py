@@ -130,8 +130,12 @@ def split_objects(ts: TrainingSet, val_fraction: float, seed: int) -> tuple[Trai
 
 
 def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, train: TrainConfig | None = None,
-               progress: bool = True, command: str | None = None) -> pathlib.Path:
-    """Train (or resume training) the CVAE of ``hand`` on ``dataset_dir``; returns the checkpoint path."""
+               progress: bool = True, command: str | None = None, init=None) -> pathlib.Path:
+    """Train (or resume training) the CVAE of ``hand`` on ``dataset_dir``; returns the checkpoint path.
+
+    ``init``: a CVAE checkpoint (same hand, same model sizes) whose weights the run starts from
+    (fine-tuning, e.g. with other loss weights); recorded in the settings.
+    """
     config = config or CVAEConfig()
     train = train or TrainConfig()
     out = pathlib.Path(out_dir)
@@ -139,7 +143,7 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
     torch.set_num_threads(train.threads)
     ds = GraspDataset(dataset_dir)
     settings = {"cvae": config.to_dict(), "train": dataclasses.asdict(train), "dataset": str(dataset_dir),
-                "dataset_hash": dataset_hash(dataset_dir), "hand": hand.name}
+                "dataset_hash": dataset_hash(dataset_dir), "hand": hand.name, "init": str(init) if init else None}
     settings_path = out / "settings.json"
     if settings_path.is_file():
         before = json.loads(settings_path.read_text())
@@ -161,6 +165,14 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
     hand_points = HandPoints(hand)
     torch.manual_seed(train.seed)
     model = GraspCVAE(config, codec.size)
+    if init is not None:
+        from optigrasp.prior.checkpoint import load_checkpoint
+
+        state, side = load_checkpoint(init, KIND, hand)
+        sizes = lambda c: {k: v for k, v in c.items() if k != "weights"}  # noqa: E731
+        if sizes(side["config"]) != sizes(config.to_dict()):
+            raise InvalidConfig(f"{init}: a model of other sizes ({sizes(side['config'])}) cannot start this run ({sizes(config.to_dict())})")
+        model.load_state_dict(state)
     opt = torch.optim.Adam(model.parameters(), lr=train.lr)
     steps_per_epoch = int(np.ceil(len(train_set) / train.batch_size))
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=train.epochs * steps_per_epoch, eta_min=train.lr / 20)
@@ -216,7 +228,7 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
         "encoder": config.encoder, "config": config.to_dict(), "train": dataclasses.asdict(train),
         "normalisation": {"frame": "canonical (centroid, principal axes, third-moment signs)", "translation_scale_m": 0.1,
                           "rotation": "6-D (first two columns)", "joints": "[-1, 1] by the hand's limits"},
-        "dataset": str(dataset_dir), "dataset_hash": settings["dataset_hash"], "dataset_grasps": int(len(ts)),
+        "dataset": str(dataset_dir), "dataset_hash": settings["dataset_hash"], "dataset_grasps": int(len(ts)), "init": settings["init"],
         "train_objects": int(len(train_set.objects)), "val_objects": int(len(val_set.objects)),
         "final_val_losses": val, "command": command, "provenance": started,
     }

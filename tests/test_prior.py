@@ -264,3 +264,14 @@ def test_training_resumes_where_it_stopped_and_ships_a_loadable_checkpoint(tmp_p
     assert len(prior.sample(blob_cloud()[0], 3)) == 3
     with pytest.raises(InvalidConfig, match="other settings"):
         training.train_cvae(allegro, dataset, tmp_path / "a", dataclasses.replace(config, latent=2), train, progress=False)
+
+
+def test_fine_tuning_needs_a_model_of_the_same_sizes(tmp_path, tiny_prior, allegro):
+    import pathlib
+
+    from optigrasp.prior.train import TrainConfig, train_cvae
+
+    dataset = pathlib.Path(__file__).resolve().parents[1] / "assets" / "datasets" / "allegro"
+    path = save_checkpoint(tmp_path / "c.pt", tiny_prior.model.state_dict(), tiny_prior.sidecar)
+    with pytest.raises(InvalidConfig, match="other sizes"):
+        train_cvae(allegro, dataset, tmp_path / "run", CVAEConfig(), TrainConfig(epochs=1, fraction=0.02, threads=1), progress=False, init=path)
