@@ -57,6 +57,7 @@ def main() -> int:
     parser.add_argument("--rows", default=",".join(ROWS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--judge-workers", type=int, default=2, help="processes for judging on the true mesh (not timed)")
+    parser.add_argument("--refine-set", action="append", default=[], metavar="NAME=JSON", help="a RefineConfig field for every row (PlanConfig.refine_fields)")
     parser.add_argument("--json", type=pathlib.Path)
     args = parser.parse_args()
     rows = [r for r in args.rows.split(",") if r]
@@ -69,13 +70,18 @@ def main() -> int:
     torch.set_num_threads(1)
     import trimesh
 
-    from optigrasp import load_hand, plan_grasp
+    from optigrasp import PlanConfig, load_hand, plan_grasp
     from optigrasp.evaluation.judge import judge
     from optigrasp.objects import load_object, object_path, resolve_object_names
     from optigrasp.provenance import provenance
     from optigrasp.views import partial_view
 
     hand = load_hand(args.hand)
+    fields = {}
+    for item in args.refine_set:
+        name, _, value = item.partition("=")
+        fields[name] = json.loads(value)
+    plan_config = PlanConfig(refine_fields=tuple(fields.items()))
     names = resolve_object_names(args.objects)[:: args.stride]
     inputs = {}
     for i, name in enumerate(names):
@@ -94,7 +100,8 @@ def main() -> int:
         t_row = time.perf_counter()
         for name in names:
             cloud, to_mesh = inputs[name][spec["input"]]
-            g = plan_grasp(cloud, hand=hand, num_grasps=args.num, verify=spec["verify"], workers=spec["workers"], seed=args.seed)
+            g = plan_grasp(cloud, hand=hand, num_grasps=args.num, verify=spec["verify"], workers=spec["workers"], seed=args.seed,
+                           config=plan_config)
             for k, v in g.meta["seconds"].items():
                 rec["seconds"][k] = rec["seconds"].get(k, 0.0) + v
             if g.meta["ipopt_iterations_mean"] is not None:

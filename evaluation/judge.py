@@ -37,7 +37,7 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from optigrasp.checks import check_grasps, check_workers, worker_ignores_interrupt
+from optigrasp.checks import check_grasps, check_workers, work_chunks, worker_ignores_interrupt
 from optigrasp.collision import IDENTITY, signed_distance
 from optigrasp.errors import InvalidConfig, InvalidGrasp
 from optigrasp.grasps import GraspSet, atomic_write_npz
@@ -569,7 +569,7 @@ def judge(hand, obj, grasps: GraspSet, config: JudgeConfig | None = None, worker
     if workers <= 1 or k <= 1:
         result = Judge(hand, obj, config)(grasps, progress=progress)
         return dataclasses.replace(result, meta=meta)
-    chunks = [list(range(a, min(a + 4, k))) for a in range(0, k, 4)]
+    chunks = work_chunks(k, workers)
     _WORKER.clear()
     _WORKER.update(hand=hand, obj=obj, config=config, grasps=grasps)
     ctx = multiprocessing.get_context("fork")

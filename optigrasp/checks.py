@@ -6,7 +6,7 @@ import numpy as np
 
 from optigrasp.errors import InvalidConfig, InvalidGrasp
 
-__all__ = ["check_workers", "check_grasps", "worker_ignores_interrupt", "JOINT_LIMIT_TOLERANCE_RAD"]
+__all__ = ["check_workers", "check_grasps", "worker_ignores_interrupt", "work_chunks", "JOINT_LIMIT_TOLERANCE_RAD"]
 
 JOINT_LIMIT_TOLERANCE_RAD = 1e-4  # rounding slack: a file written in float32 may sit just past a limit
 
@@ -43,3 +43,10 @@ def worker_ignores_interrupt() -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def work_chunks(k: int, workers: int, largest: int = 4) -> list[list[int]]:
+    """Indices 0..k-1 in consecutive chunks for a pool of ``workers``: at most ``largest`` each,
+    and small enough that every worker gets one (4 grasps on 2 workers: 2 and 2, not 4 and 0)."""
+    size = max(1, min(largest, -(-k // max(1, workers))))
+    return [list(range(a, min(a + size, k))) for a in range(0, k, size)]

@@ -58,12 +58,19 @@ class PlanConfig:
         candidates: prior samples drawn per grasp asked for.
         sampling_attempts: annotation attempts per grasp asked for (``prior="sampling"``).
         duplicate_m, duplicate_deg: a grasp whose wrist is within both of a better one's is a duplicate.
+        refine_fields: RefineConfig fields over the hand's defaults (``RefineConfig.for_hand``),
+            as (name, value) pairs. Default: the grasp kept 3 mm clear of the cloud's geometry
+            (``grasp_clearance_m``; the squeeze still closes to contact), since a cloud's
+            geometry only approximates the object between its points: on complete clouds of 17
+            validation objects, 91 % of the grasps were within 1 mm of the true mesh at the
+            NLP's 0.5 mm, 97 % at 2 mm, 100 % at 3 mm (benchmarks/bench_plan.py).
     """
 
     candidates: int = 4
     sampling_attempts: int = 40
     duplicate_m: float = 0.01
     duplicate_deg: float = 15.0
+    refine_fields: tuple = (("grasp_clearance_m", 0.003),)
 
     def __post_init__(self):
         for name in ("candidates", "sampling_attempts"):
@@ -72,6 +79,10 @@ class PlanConfig:
                 raise InvalidConfig(f"{name} must be a whole number, at least 1; got {v!r}")
         if not (self.duplicate_m >= 0 and self.duplicate_deg >= 0):
             raise InvalidConfig("duplicate_m and duplicate_deg must be >= 0")
+        from optigrasp.solvers.config import RefineConfig
+
+        object.__setattr__(self, "refine_fields", tuple((str(k), v) for k, v in dict(self.refine_fields).items()))
+        RefineConfig.from_dict(dict(self.refine_fields))  # a bad field fails here, before any work
 
 
 def _choice(name: str, value, choices) -> None:
@@ -208,9 +219,10 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         done += len(chunk)
         t0 = time.perf_counter()
         if refine == "nlp":
+            from optigrasp.solvers.config import RefineConfig
             from optigrasp.solvers.refine import refine as run_refine
 
-            result = run_refine(hand, geometry, chunk, workers=workers)
+            result = run_refine(hand, geometry, chunk, RefineConfig.for_hand(hand, dict(config.refine_fields)), workers=workers)
             grasps, status, grip = result.grasps, result.status.tolist(), result.grip_residual
             iterations.extend(result.inner_iterations.tolist())
         else:

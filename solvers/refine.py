@@ -32,7 +32,7 @@ import time
 
 import numpy as np
 
-from optigrasp.checks import check_grasps, check_workers, worker_ignores_interrupt
+from optigrasp.checks import check_grasps, check_workers, work_chunks, worker_ignores_interrupt
 from optigrasp.grasps import GraspSet
 from optigrasp.provenance import provenance
 from optigrasp.rotations import slerp
@@ -517,7 +517,7 @@ def refine(hand, obj, grasps: GraspSet, config: RefineConfig | None = None, work
     if workers <= 1 or len(grasps) <= 1:
         return Refiner(hand, obj, config)(grasps, progress=progress)
     k = len(grasps)
-    chunks = [list(range(a, min(a + 4, k))) for a in range(0, k, 4)]
+    chunks = work_chunks(k, workers)
     _WORKER.clear()
     # built (and compiled, with jit) once here; the forked workers inherit it
     _WORKER.update(refiner=Refiner(hand, obj, config), grasps=grasps)

@@ -831,3 +831,12 @@ def test_the_contact_energy_counts_distance_above_the_configured_threshold(alleg
     x[6 + n + far] -= 0.001
     g = np.array(pr.terms["constraints"](x, p)).ravel()[rows]
     assert np.max(pr.lbg[rows] - g) == pytest.approx(0.001, abs=1e-9)
+
+
+def test_work_is_split_so_that_every_worker_gets_some():
+    from optigrasp.checks import work_chunks
+
+    assert work_chunks(4, 2) == [[0, 1], [2, 3]]
+    assert work_chunks(9, 2) == [[0, 1, 2, 3], [4, 5, 6, 7], [8]]
+    assert work_chunks(3, 1) == [[0, 1, 2]]
+    assert work_chunks(1, 2) == [[0]]
