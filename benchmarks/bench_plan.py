@@ -57,7 +57,7 @@ def main() -> int:
     parser.add_argument("--rows", default=",".join(ROWS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--judge-workers", type=int, default=2, help="processes for judging on the true mesh (not timed)")
-    parser.add_argument("--refine-set", action="append", default=[], metavar="NAME=JSON", help="a RefineConfig field for every row (PlanConfig.refine_fields)")
+    parser.add_argument("--refine-set", action="append", default=[], metavar="NAME=JSON", help="a RefineConfig field for every row, over PlanConfig's default refine_fields")
     parser.add_argument("--json", type=pathlib.Path)
     args = parser.parse_args()
     rows = [r for r in args.rows.split(",") if r]
@@ -81,7 +81,7 @@ def main() -> int:
     for item in args.refine_set:
         name, _, value = item.partition("=")
         fields[name] = json.loads(value)
-    plan_config = PlanConfig(refine_fields=tuple(fields.items()))
+    plan_config = PlanConfig(refine_fields=tuple({**dict(PlanConfig().refine_fields), **fields}.items()))  # the defaults, --refine-set over them
     names = resolve_object_names(args.objects)[:: args.stride]
     inputs = {}
     for i, name in enumerate(names):
