@@ -20,7 +20,7 @@ import numpy as np
 
 from optigrasp.errors import InvalidGraspFile
 
-__all__ = ["GraspSet", "GRASP_FILE_KEYS", "atomic_write_npz"]
+__all__ = ["GraspSet", "GRASP_FILE_KEYS", "atomic_write", "atomic_write_npz"]
 
 GRASP_FILE_KEYS = (
     "hand",
@@ -48,19 +48,16 @@ _FLOAT_FIELDS = {
 }
 
 
-def atomic_write_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> pathlib.Path:
-    """Write ``arrays`` to ``path`` (.npz) atomically: a temporary file in the same folder, then rename.
-
-    A reader never sees a half-written file, whatever moment the writer is killed at.
-    """
+def atomic_write(path: str | os.PathLike, write) -> pathlib.Path:
+    """Write ``path`` atomically: ``write(f)`` fills a temporary binary file in the same folder,
+    which is then synced and renamed over ``path``. A reader never sees a half-written file,
+    whatever moment the writer is killed at."""
     path = pathlib.Path(path)
-    if path.suffix != ".npz":
-        path = path.with_suffix(path.suffix + ".npz")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)  # mkstemp makes files private; these are data files
@@ -70,6 +67,14 @@ def atomic_write_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> 
             os.unlink(tmp)
         raise
     return path
+
+
+def atomic_write_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> pathlib.Path:
+    """Write ``arrays`` to ``path`` (.npz, compressed, no pickle) atomically (:func:`atomic_write`)."""
+    path = pathlib.Path(path)
+    if path.suffix != ".npz":
+        path = path.with_suffix(path.suffix + ".npz")
+    return atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
 
 def _shard_hand(path: pathlib.Path) -> dict:

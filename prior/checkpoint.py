@@ -9,34 +9,21 @@ order than the hand it is loaded for is refused (:class:`~optigrasp.errors.Inval
 from __future__ import annotations
 
 import json
-import os
 import pathlib
-import tempfile
 
 import torch
 
 from optigrasp import assets
 from optigrasp.dataset import write_json_atomic
 from optigrasp.errors import InvalidCheckpoint
+from optigrasp.grasps import atomic_write
 
 __all__ = ["save_checkpoint", "load_checkpoint", "shipped_checkpoint", "atomic_torch_save"]
 
 
 def atomic_torch_save(obj, path) -> pathlib.Path:
-    """``torch.save`` to a temporary file in the same folder, then rename."""
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    """``torch.save`` to a temporary file in the same folder, then rename (:func:`atomic_write`)."""
+    return atomic_write(path, lambda f: torch.save(obj, f))
 
 
 def save_checkpoint(path, state_dict: dict, sidecar: dict) -> pathlib.Path:
