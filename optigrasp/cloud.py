@@ -21,7 +21,7 @@ import numpy as np
 
 from optigrasp.errors import InvalidPointCloud
 
-__all__ = ["PointCloud", "MIN_POINTS", "MAX_EXTENT_M"]
+__all__ = ["PointCloud", "principal_frame", "MIN_POINTS", "MAX_EXTENT_M"]
 
 MIN_POINTS = 64
 MAX_EXTENT_M = 1.0
@@ -80,3 +80,27 @@ class PointCloud:
 
     def __repr__(self) -> str:
         return f"PointCloud({len(self)} points, extent {float((self.points.max(0) - self.points.min(0)).max()):.3f} m)"
+
+
+def principal_frame(points: np.ndarray) -> np.ndarray:
+    """4×4 pose, in the points' frame, of the principal frame of (N, 3) ``points``.
+
+    Origin at the centroid; axes along the principal axes, largest spread first, each pointing
+    toward the side where the points' third moment is positive, the third one completing a
+    right-handed frame. Rotating and moving the points moves the frame with them (exactly, up
+    to rounding), except where the points are symmetric: equal spreads or a vanishing third
+    moment leave an axis free, and the points look (nearly) the same in either choice. ``T⁻¹ · p``
+    gives the points in this frame. The prior's canonical frame and the solid of
+    ``ObjectGeometry.from_cloud`` are built in it.
+    """
+    p = np.asarray(points, dtype=float)
+    centre = p.mean(axis=0)
+    _, axes = np.linalg.eigh(np.cov((p - centre).T))
+    axes = axes[:, ::-1]
+    skew = np.sum(((p - centre) @ axes) ** 3, axis=0)
+    axes = axes * np.where(skew < 0, -1.0, 1.0)
+    if np.linalg.det(axes) < 0:
+        axes[:, 2] *= -1
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = axes, centre
+    return T

@@ -35,10 +35,13 @@ def farthest_point_sampling(points: np.ndarray, k: int, start: list[int] | None 
         return np.arange(len(points))
     chosen = list(start) if start else [int(np.argmax(np.linalg.norm(points - points.mean(0), axis=1)))]
     d = np.min(np.linalg.norm(points[:, None] - points[chosen][None], axis=2), axis=1)
+    # per-axis arrays: the distances norm() gives, bit for bit ((x² + y²) + z², then the root),
+    # in a third of the time (the loop runs k times; the prior calls it on every cloud)
+    x, y, z = (np.ascontiguousarray(points[:, j]) for j in range(3))
     while len(chosen) < k:
         i = int(np.argmax(d))
         chosen.append(i)
-        d = np.minimum(d, np.linalg.norm(points - points[i], axis=1))
+        np.minimum(d, np.sqrt((x - x[i]) ** 2 + (y - y[i]) ** 2 + (z - z[i]) ** 2), out=d)
     return np.array(chosen[:k], dtype=int)
 
 

@@ -36,7 +36,7 @@ from scipy import ndimage
 from scipy.cluster.vq import kmeans2
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-from optigrasp.cloud import PointCloud
+from optigrasp.cloud import PointCloud, principal_frame
 from optigrasp.collision import IDENTITY, coal_convex, coal_transform, signed_distance, signed_distance_value
 from optigrasp.contacts import farthest_point_sampling
 from optigrasp.convex import CoacdConfig, decompose
@@ -248,13 +248,8 @@ class ObjectGeometry:
         world_pts = cloud.points
         # Work in the cloud's principal frame (axes signed by the third moment), so that a
         # rigidly moved cloud gets the same voxels, clusters and pieces, moved.
-        centre = world_pts.mean(axis=0)
-        _, axes = np.linalg.eigh(np.cov((world_pts - centre).T))
-        axes = axes[:, ::-1]
-        skew = np.sum(((world_pts - centre) @ axes) ** 3, axis=0)
-        axes = axes * np.where(skew < 0, -1.0, 1.0)
-        if np.linalg.det(axes) < 0:
-            axes[:, 2] *= -1
+        frame = principal_frame(world_pts)
+        axes, centre = frame[:3, :3], frame[:3, 3]
         # rounded to 1 nm so that float noise of the rotation cannot change a later decision
         pts = np.round((world_pts - centre) @ axes, 9)
         extent = float((pts.max(0) - pts.min(0)).max())

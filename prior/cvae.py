@@ -1,6 +1,6 @@
 """DVGG's grasp CVAE: an object encoder, q(z | cloud, grasp) and p(grasp | z, cloud), and its losses.
 
-Grasp vector (in the cloud's canonical frame, :mod:`optigrasp.prior.frames`), of size 9 + n:
+Grasp vector (in the cloud's canonical frame, :func:`optigrasp.cloud.principal_frame`), of size 9 + n:
 wrist translation / ``TRANSLATION_SCALE``, the continuous 6-D rotation (the first two columns
 of the wrist rotation matrix, Zhou et al. 2019), and the joints mapped to [−1, 1] by their
 limits. Object encoders: ``pointnet`` (a shared per-point MLP and a max over points) or ``bps``
@@ -212,11 +212,11 @@ class HandPoints(nn.Module):
             kr.append(np.full(len(g.key_points), g.radius))
         kb, kl, kr = np.concatenate(kb), np.concatenate(kl), np.concatenate(kr)
         if len(kb) > MAX_KEY_POINTS:
-            from optigrasp.prior.frames import farthest_point_indices
+            from optigrasp.contacts import farthest_point_sampling
 
             poses = hand.body_poses(np.zeros(3), np.array([1.0, 0, 0, 0]), hand.open_posture)
             world = np.einsum("kij,kj->ki", poses[kb, :3, :3], kl) + poses[kb, :3, 3]
-            keep = np.sort(farthest_point_indices(world, MAX_KEY_POINTS))
+            keep = np.sort(farthest_point_sampling(world, MAX_KEY_POINTS))
             kb, kl, kr = kb[keep], kl[keep], kr[keep]
         bodies, local, radius = [cc.body, kb], [cc.pos, kl], [np.zeros(len(cc)), kr]
         self.n_contact = len(cc)

@@ -2,7 +2,7 @@
 
 :func:`build_training_set` reads a grasp dataset (``optigrasp.dataset``) and, for each object,
 samples ``n_cloud`` surface points with their normals from its mesh, computes the cloud's
-canonical frame (:func:`optigrasp.prior.frames.canonical_frame`) and expresses the cloud and
+canonical frame (:func:`optigrasp.cloud.principal_frame`) and expresses the cloud and
 the object's grasps in it. The result is one ``TrainingSet`` (arrays only; saved as an npz
 without pickle so a resumed run reads it back instead of sampling again).
 
@@ -21,11 +21,11 @@ import pathlib
 import numpy as np
 import trimesh
 
+from optigrasp.cloud import principal_frame
 from optigrasp.dataset import GraspDataset
 from optigrasp.errors import InvalidDataset
 from optigrasp.grasps import atomic_write_npz
 from optigrasp.objects import object_path
-from optigrasp.prior.frames import canonical_frame
 from optigrasp.rotations import quat_to_matrix, rotvec_to_matrix
 
 __all__ = ["TrainingSet", "build_training_set", "dataset_hash", "augment", "FLIPS"]
@@ -109,7 +109,7 @@ def build_training_set(dataset_dir, joint_names, n_cloud: int = 2048, seed: int 
         keep.sort()
         mesh = trimesh.load(object_path(obj), force="mesh", process=True)
         p, n = surface_samples(mesh, n_cloud, seed=int(rng.integers(2**31)))
-        T = canonical_frame(p)
+        T = principal_frame(p)
         Rc, c = T[:3, :3], T[:3, 3]
         names.append(obj)
         clouds.append((p - c) @ Rc)

@@ -4,7 +4,7 @@
     grasps = prior.sample(cloud, 64, seed=0)         # GraspSet, in the cloud's frame
 
 The cloud is validated (:class:`~optigrasp.cloud.PointCloud`), put in its canonical frame
-(:mod:`optigrasp.prior.frames`), reduced to the encoder's ``n_points`` by farthest point
+(:func:`optigrasp.cloud.principal_frame`), reduced to the encoder's ``n_points`` by farthest point
 sampling; latents are drawn from N(0, I) with the given seed and decoded in one batch; the
 grasps are taken back to the cloud's frame, their joints clipped to the limits, and given the
 hand's pregrasp and squeeze postures.
@@ -17,12 +17,12 @@ import functools
 import numpy as np
 import torch
 
-from optigrasp.cloud import PointCloud
+from optigrasp.cloud import PointCloud, principal_frame
+from optigrasp.contacts import farthest_point_sampling
 from optigrasp.errors import InvalidConfig
 from optigrasp.grasps import GraspSet
 from optigrasp.prior.checkpoint import load_checkpoint, shipped_checkpoint
 from optigrasp.prior.cvae import CVAEConfig, GraspCodec, GraspCVAE
-from optigrasp.prior.frames import canonical_frame, farthest_point_indices
 from optigrasp.rotations import matrix_to_quat
 
 __all__ = ["GraspPrior", "KIND", "shipped_prior"]
@@ -57,9 +57,9 @@ class GraspPrior:
 
     def canonical_cloud(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(the encoder's input points in the canonical frame, the canonical frame's 4×4 pose)."""
-        T = canonical_frame(points)
+        T = principal_frame(points)
         local = (points - T[:3, 3]) @ T[:3, :3]
-        return local[farthest_point_indices(local, self.config.n_points)], T
+        return local[farthest_point_sampling(local, self.config.n_points)], T
 
     @torch.no_grad()
     def sample(self, cloud, num_grasps: int, seed: int = 0, meta: dict | None = None) -> GraspSet:

@@ -12,11 +12,12 @@ import torch
 import trimesh
 
 from optigrasp import GraspSet
+from optigrasp.cloud import principal_frame
+from optigrasp.contacts import farthest_point_sampling
 from optigrasp.errors import InvalidCheckpoint, InvalidConfig, InvalidPointCloud
 from optigrasp.prior.checkpoint import load_checkpoint, save_checkpoint
 from optigrasp.prior.cvae import LOSS_NAMES, CVAEConfig, GraspCodec, GraspCVAE, HandPoints, cvae_losses
 from optigrasp.prior.data import TrainingSet, augment
-from optigrasp.prior.frames import canonical_frame, farthest_point_indices
 from optigrasp.prior.sampler import KIND, GraspPrior
 from optigrasp.prior.train import batch_tensors
 from optigrasp.rotations import quat_to_matrix, random_quat
@@ -69,14 +70,14 @@ def test_hand_points_equal_the_foundation_kinematics(allegro, rng):
 
 def test_the_canonical_frame_moves_with_the_cloud(rng):
     p, _ = blob_cloud()
-    T = canonical_frame(p)
+    T = principal_frame(p)
     np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-12)
     assert np.linalg.det(T[:3, :3]) > 0
     for _ in range(3):
         M = random_rigid(rng)
         moved = p @ M[:3, :3].T + M[:3, 3]
-        np.testing.assert_allclose(canonical_frame(moved), M @ T, atol=1e-9)
-        np.testing.assert_array_equal(np.sort(farthest_point_indices(moved, 200)), np.sort(farthest_point_indices(p, 200)))
+        np.testing.assert_allclose(principal_frame(moved), M @ T, atol=1e-9)
+        np.testing.assert_array_equal(np.sort(farthest_point_sampling(moved, 200)), np.sort(farthest_point_sampling(p, 200)))
 
 
 @pytest.mark.parametrize("encoder", ["bps", "pointnet"])
@@ -94,7 +95,7 @@ def tiny_set(hand, rng, k=24):
     g = GraspSet.load(JUDGE_CASES / "allegro_sphere.npz")
     mesh = trimesh.load(JUDGE_CASES / "sphere6cm.obj", force="mesh")
     points, faces = trimesh.sample.sample_surface(mesh, 512, seed=0)
-    T = canonical_frame(points)
+    T = principal_frame(points)
     R, c = T[:3, :3], T[:3, 3]
     idx = np.arange(k) % len(g)
     return TrainingSet(
