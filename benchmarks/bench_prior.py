@@ -93,7 +93,7 @@ def main() -> int:
     torch.set_num_threads(1)
     import trimesh
 
-    from optigrasp import GraspSet, load_hand
+    from optigrasp import load_hand
     from optigrasp.dataset import GraspDataset
     from optigrasp.evaluation.datagen import sample_grasps
     from optigrasp.evaluation.metrics import coverage_rate, diversity

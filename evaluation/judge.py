@@ -39,7 +39,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from optigrasp.checks import check_grasps, check_workers, work_chunks, worker_ignores_interrupt
 from optigrasp.collision import IDENTITY, signed_distance
-from optigrasp.errors import InvalidConfig, InvalidGrasp
+from optigrasp.errors import InvalidConfig
 from optigrasp.grasps import GraspSet, atomic_write_npz
 from optigrasp.provenance import provenance
 from optigrasp.rotations import quat_multiply, wxyz_to_xyzw, xyzw_to_wxyz
@@ -485,14 +485,14 @@ class Judge:
     def simulate(self, grasps: GraspSet, i: int) -> dict:
         """The verdict of grasp ``i`` alone: initial penetration check, then the setting's test
         (with ε and the links in contact at the squeezed posture it reached; NaN if not simulated)."""
-        self._at_squeeze = {"epsilon_squeezed": np.nan, "contact_count_squeezed": np.nan}
+        unmeasured = {"object_translation_m": np.nan, "object_rotation_deg": np.nan, "epsilon_squeezed": np.nan, "contact_count_squeezed": np.nan}
+        self._at_squeeze = {k: unmeasured[k] for k in ("epsilon_squeezed", "contact_count_squeezed")}
         if self._initial_penetration(grasps, i):
-            return {"success": False, "failure": "initial_penetration", "object_translation_m": np.nan, "object_rotation_deg": np.nan, **self._at_squeeze}
+            return {"success": False, "failure": "initial_penetration", **unmeasured}
         try:
             ok, dt, da = (self._fc_test if self.config.setting == "fc" else self._seed_test)(grasps, i)
         except _Unstable:
-            return {"success": False, "failure": "unstable", "object_translation_m": np.nan, "object_rotation_deg": np.nan,
-                    "epsilon_squeezed": np.nan, "contact_count_squeezed": np.nan}
+            return {"success": False, "failure": "unstable", **unmeasured}
         finally:
             self.scene.data.xfrc_applied[:] = 0.0
         failure = "" if ok else ("dropped" if self.config.setting == "fc" else "slipped")

@@ -17,7 +17,7 @@ import numpy as np
 from optigrasp.errors import RenderUnavailable
 from optigrasp.mjcf import ROOT_JOINT
 
-__all__ = ["RenderConfig", "SceneBuilder", "render_hand", "render_grasp", "save_png", "tile_images"]
+__all__ = ["RenderConfig", "SceneBuilder", "render_hand", "render_grasp", "render_grid", "save_png", "tile_images"]
 
 OBJECT_RGBA = (0.25, 0.55, 0.95, 0.55)
 CONTACT_RGBA = (0.95, 0.15, 0.1, 1.0)
@@ -197,6 +197,15 @@ def render_grasp(hand, obj, grasps, index: int, config: RenderConfig | None = No
     data = _hand_qpos(hand, model, t, q, th)
     focus = np.array([g for g in range(model.ngeom) if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_PLANE and model.geom_group[g] < 3])
     return render_frame(model, data, config, focus)
+
+
+def render_grid(hand, obj, grasps, n: int, columns: int, width: int, height: int) -> np.ndarray:
+    """The first ``n`` grasps of ``grasps`` on ``obj`` in a grid of ``columns`` that fills
+    ``width`` × ``height`` pixels (each picture as :func:`render_grasp` draws it)."""
+    n = min(n, len(grasps))
+    columns = min(columns, n)
+    cfg = RenderConfig(width=width // columns, height=height // -(-n // columns))
+    return tile_images([render_grasp(hand, obj, grasps, i, cfg) for i in range(n)], columns=columns)
 
 
 def tile_images(images: list[np.ndarray], columns: int) -> np.ndarray:

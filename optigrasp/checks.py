@@ -6,15 +6,20 @@ import numpy as np
 
 from optigrasp.errors import InvalidConfig, InvalidGrasp
 
-__all__ = ["check_workers", "check_grasps", "worker_ignores_interrupt", "work_chunks", "JOINT_LIMIT_TOLERANCE_RAD"]
+__all__ = ["check_count", "check_workers", "check_grasps", "worker_ignores_interrupt", "work_chunks", "JOINT_LIMIT_TOLERANCE_RAD"]
 
 JOINT_LIMIT_TOLERANCE_RAD = 1e-4  # rounding slack: a file written in float32 may sit just past a limit
 
 
+def check_count(name: str, value, of: str = "") -> None:
+    """That ``value`` is a whole number (not a bool), at least 1 (InvalidConfig naming ``name`` if not)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise InvalidConfig(f"{name} must be a whole number{of}, at least 1; got {value!r}")
+
+
 def check_workers(workers) -> None:
     """That ``workers`` is a process count: a whole number, at least 1 (InvalidConfig if not)."""
-    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
-        raise InvalidConfig(f"workers must be a whole number of processes, at least 1; got {workers!r}")
+    check_count("workers", workers, " of processes")
 
 
 def check_grasps(hand, grasps) -> None:

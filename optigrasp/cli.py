@@ -15,6 +15,8 @@ import sys
 
 __all__ = ["main"]
 
+from optigrasp.errors import OptigraspError
+
 log = logging.getLogger("optigrasp")
 
 
@@ -25,13 +27,8 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"optigrasp: error: {self.prog.removeprefix('optigrasp ')}: {message}\n")
 
 
-def _usage_error(message: str):
-    from optigrasp.errors import OptigraspError
-
-    class UsageError(OptigraspError):
-        pass
-
-    return UsageError(message)
+class _UsageError(OptigraspError):
+    """A command given without what it needs (reported like every input error: one line, status 2)."""
 
 
 def _cmd_demo(args) -> int:
@@ -39,7 +36,7 @@ def _cmd_demo(args) -> int:
     import trimesh
 
     from optigrasp.evaluation.judge import judge
-    from optigrasp.evaluation.render import RenderConfig, render_grasp, save_png, tile_images
+    from optigrasp.evaluation.render import render_grid, save_png
     from optigrasp.hands import load_hand
     from optigrasp.objects import load_object, object_info, object_names, object_path
     from optigrasp.planner import plan_grasp
@@ -54,7 +51,7 @@ def _cmd_demo(args) -> int:
         what = f"one depth view ({len(cloud)} points, camera frame)"
     else:
         cloud, to_mesh = np.asarray(trimesh.sample.sample_surface(mesh, 2048, seed=args.seed)[0]), np.eye(4)
-        what = f"2048 surface samples"
+        what = "2048 surface samples"
     hand = load_hand(args.hand)
     print(f"planning {args.num} {hand.name} grasps for {name} from {what}")
     say = lambda line: print(f"  {line}", file=sys.stderr, flush=True)  # noqa: E731
@@ -70,11 +67,9 @@ def _cmd_demo(args) -> int:
     seconds = grasps.meta["seconds"]
     print(f"judged on the true mesh: {int(verdict.success.sum())}/{len(grasps)} succeed; planning took {seconds['total']:.1f} s "
           f"({', '.join(f'{k} {v:.2f}' for k, v in seconds.items() if k != 'total')})")
-    n = min(len(grasps), 4)
-    if n:
-        cfg = RenderConfig(width=args.width // min(n, 2), height=args.height // (-(-n // 2)))
-        image = tile_images([render_grasp(hand, obj, on_mesh, i, cfg) for i in range(n)], columns=min(n, 2))
-        print(f"picture of the best {n}: {save_png(image, pathlib.Path(args.out) / f'{name}.png')}")
+    if len(grasps):
+        image = render_grid(hand, obj, on_mesh, 4, 2, args.width, args.height)
+        print(f"picture of the best {min(len(grasps), 4)}: {save_png(image, pathlib.Path(args.out) / f'{name}.png')}")
     return 0
 
 
@@ -86,7 +81,7 @@ def _cmd_hands(args) -> int:
             print(name)
         return 0
     if args.name is None:
-        raise _usage_error(f"hands {args.action}: give a hand name: " + ", ".join(known_hands()))
+        raise _UsageError(f"hands {args.action}: give a hand name: " + ", ".join(known_hands()))
     hand = load_hand(args.name)
     if args.action == "show":
         print(hand.summary())
@@ -135,7 +130,7 @@ def _cmd_objects(args) -> int:
                 print(f"{name} ({len(members)}): {' '.join(members)}")
         return 0
     if not args.name:
-        raise _usage_error("objects path: give an object name (`optigrasp objects list` prints them)")
+        raise _UsageError("objects path: give an object name (`optigrasp objects list` prints them)")
     print(object_path(args.name))
     return 0
 
@@ -256,19 +251,14 @@ def _cmd_refine(args) -> int:
 
 def _cmd_render(args) -> int:
     from optigrasp.errors import InvalidGraspFile
-    from optigrasp.evaluation.render import RenderConfig, render_grasp, save_png, tile_images
+    from optigrasp.evaluation.render import RenderConfig, render_grasp, render_grid, save_png
 
     grasps, hand = _load_grasps(args.grasps, args.hand)
     if len(grasps) == 0:
         raise InvalidGraspFile(f"{args.grasps} holds no grasps: nothing to render")
     obj, _ = _object_geometry(args.object)
     if args.grid:
-        n = min(args.grid, len(grasps))
-        columns = min(n, 4)
-        rows = -(-n // columns)
-        cfg = RenderConfig(width=args.width // columns, height=args.height // rows)  # the grid fills WIDTH×HEIGHT
-        images = [render_grasp(hand, obj, grasps, i, cfg) for i in range(n)]
-        image = tile_images(images, columns=columns)
+        image = render_grid(hand, obj, grasps, args.grid, 4, args.width, args.height)  # the grid fills WIDTH×HEIGHT
     else:
         if not 0 <= args.index < len(grasps):
             raise InvalidGraspFile(f"--index {args.index} is out of range: the file holds {len(grasps)} grasps")
@@ -343,15 +333,13 @@ def _cmd_plan(args) -> int:
     path = grasps.save(args.out or src.with_name(f"{src.stem}.grasps.npz"))
     if args.render:
         from optigrasp.cloud_io import read_cloud
-        from optigrasp.evaluation.render import RenderConfig, render_grasp, save_png, tile_images
+        from optigrasp.evaluation.render import render_grid, save_png
         from optigrasp.geometry import ObjectGeometry
         from optigrasp.hands import load_hand
 
-        obj = ObjectGeometry.from_cloud(read_cloud(args.input, seed=args.seed))
-        n = min(len(grasps), 4)
-        if n:
-            images = [render_grasp(load_hand(args.hand), obj, grasps, i, RenderConfig(width=400, height=300)) for i in range(n)]
-            save_png(tile_images(images, columns=min(n, 2)), args.render)
+        if len(grasps):
+            obj = ObjectGeometry.from_cloud(read_cloud(args.input, seed=args.seed))
+            save_png(render_grid(load_hand(args.hand), obj, grasps, 4, 2, 800, 600), args.render)
     meta = grasps.meta
     if args.json:
         print(json.dumps({"output": str(path), "status": grasps.status.tolist(), "score": grasps.score.tolist(),
@@ -385,7 +373,7 @@ def _cmd_train(args) -> int:
         except ValueError:
             weights[name] = float("nan")
         if weights[name] != weights[name]:
-            raise _usage_error(f"train: --weight takes NAME=NUMBER; got {item!r}")
+            raise _UsageError(f"train: --weight takes NAME=NUMBER; got {item!r}")
     config = CVAEConfig(encoder=args.encoder, latent=args.latent, weights=tuple(weights.items()))
     train = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed, fraction=args.fraction, threads=args.threads,
                         kl_warmup_epochs=args.kl_warmup_epochs)
@@ -543,8 +531,6 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
-    from optigrasp.errors import OptigraspError
-
     try:
         return args.func(args)
     except OptigraspError as e:

@@ -39,7 +39,7 @@ import time
 
 import numpy as np
 
-from optigrasp.checks import check_workers
+from optigrasp.checks import check_count, check_workers
 from optigrasp.cloud import PointCloud
 from optigrasp.errors import InvalidConfig, InvalidPointCloud
 
@@ -74,9 +74,7 @@ class PlanConfig:
 
     def __post_init__(self):
         for name in ("candidates", "sampling_attempts"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise InvalidConfig(f"{name} must be a whole number, at least 1; got {v!r}")
+            check_count(name, getattr(self, name))
         if not (self.duplicate_m >= 0 and self.duplicate_deg >= 0):
             raise InvalidConfig("duplicate_m and duplicate_deg must be >= 0")
         from optigrasp.solvers.config import RefineConfig
@@ -141,8 +139,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     """
     t_start = time.perf_counter()
     config = config or PlanConfig()
-    if isinstance(num_grasps, bool) or not isinstance(num_grasps, (int, np.integer)) or num_grasps < 1:
-        raise InvalidConfig(f"num_grasps must be a whole number, at least 1; got {num_grasps!r}")
+    check_count("num_grasps", num_grasps)
     _choice("view", view, VIEWS)
     _choice("prior", prior, PRIORS)
     if refine == "learned":
@@ -168,7 +165,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     t0 = time.perf_counter()
     from optigrasp.views import SINGLE_VIEW_THRESHOLD, single_view_score
 
-    score, direction = single_view_score(points)
+    score, _ = single_view_score(points)
     single = score >= SINGLE_VIEW_THRESHOLD
     if view == "complete" and single:
         raise InvalidPointCloud(
@@ -202,7 +199,12 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
 
     from optigrasp.grasps import GraspSet
 
-    chunks, done, verified = [], 0, 0
+    if refine == "nlp":
+        from optigrasp.solvers.config import RefineConfig
+        from optigrasp.solvers.refine import refine as run_refine
+
+        refine_config = RefineConfig.for_hand(hand, dict(config.refine_fields))
+    chunks, done, verified, all_grasps = [], 0, 0, None
     rows = {"status": [], "grip": [], "passed": [], "refined_ok": []}
     iterations = []
     while done < len(candidates):
@@ -219,10 +221,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         done += len(chunk)
         t0 = time.perf_counter()
         if refine == "nlp":
-            from optigrasp.solvers.config import RefineConfig
-            from optigrasp.solvers.refine import refine as run_refine
-
-            result = run_refine(hand, geometry, chunk, RefineConfig.for_hand(hand, dict(config.refine_fields)), workers=workers)
+            result = run_refine(hand, geometry, chunk, refine_config, workers=workers)
             grasps, status, grip = result.grasps, result.status.tolist(), result.grip_residual
             iterations.extend(result.inner_iterations.tolist())
         else:
@@ -257,8 +256,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
             break
 
     t0 = time.perf_counter()
-    if chunks:
-        all_grasps = GraspSet.concatenate(chunks, meta={})
+    if all_grasps is not None:  # every chunk's grasps, concatenated by the loop
         grip = np.array(rows["grip"])
         key_grip = np.where(np.isfinite(grip), grip, np.inf)
         order = np.lexsort((key_grip, ~np.array(rows["refined_ok"]), ~np.array(rows["passed"])))

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from optigrasp.checks import check_count
 from optigrasp.errors import InvalidConfig
 
 __all__ = ["CVAEConfig", "GraspCVAE", "HandPoints", "GraspCodec", "LOSS_NAMES", "cvae_losses", "rot6d_to_matrix"]
@@ -69,8 +70,7 @@ class CVAEConfig:
         if self.encoder not in ("bps", "pointnet"):
             raise InvalidConfig(f"encoder must be 'bps' or 'pointnet', not {self.encoder!r}")
         for name in ("latent", "width", "object_features", "n_points", "n_basis"):
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise InvalidConfig(f"{name} must be a positive integer, not {getattr(self, name)!r}")
+            check_count(name, getattr(self, name))
         if not self.basis_radius_m > 0:
             raise InvalidConfig("basis_radius_m must be > 0")
         unknown = sorted({k for k, _ in self.weights} - set(LOSS_NAMES))

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import pathlib
 
 import numpy as np
@@ -133,7 +132,3 @@ def augment(rng: np.random.Generator, k: int, max_angle_rad: float = 0.25) -> np
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
     small = rotvec_to_matrix(axis * rng.uniform(0, max_angle_rad, size=(k, 1)))
     return small @ flips
-
-
-def describe(ts: TrainingSet) -> str:
-    return json.dumps({"objects": int(len(ts.objects)), "grasps": int(len(ts))})

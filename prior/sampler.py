@@ -19,7 +19,7 @@ import torch
 
 from optigrasp.cloud import PointCloud, principal_frame
 from optigrasp.contacts import farthest_point_sampling
-from optigrasp.errors import InvalidConfig
+from optigrasp.checks import check_count
 from optigrasp.grasps import GraspSet
 from optigrasp.prior.checkpoint import load_checkpoint, shipped_checkpoint
 from optigrasp.prior.cvae import CVAEConfig, GraspCodec, GraspCVAE
@@ -64,8 +64,7 @@ class GraspPrior:
     @torch.no_grad()
     def sample(self, cloud, num_grasps: int, seed: int = 0, meta: dict | None = None) -> GraspSet:
         """``num_grasps`` grasps for ``cloud`` (N, 3) in its frame, from latents drawn with ``seed``."""
-        if not isinstance(num_grasps, (int, np.integer)) or isinstance(num_grasps, bool) or num_grasps < 1:
-            raise InvalidConfig(f"num_grasps must be a positive integer, not {num_grasps!r}")
+        check_count("num_grasps", num_grasps)
         points = PointCloud(cloud).points
         local, T = self.canonical_cloud(points)
         g = torch.Generator().manual_seed(int(seed))

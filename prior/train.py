@@ -25,7 +25,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from optigrasp.dataset import GraspDataset
+from optigrasp.checks import check_count
+from optigrasp.dataset import GraspDataset, write_json_atomic
 from optigrasp.errors import InvalidConfig
 from optigrasp.prior.checkpoint import atomic_torch_save, save_checkpoint
 from optigrasp.prior.cvae import LOSS_NAMES, CVAEConfig, GraspCodec, GraspCVAE, HandPoints, cvae_losses
@@ -69,9 +70,7 @@ class TrainConfig:
         if not isinstance(self.kl_warmup_epochs, int) or self.kl_warmup_epochs < 0:
             raise InvalidConfig("kl_warmup_epochs must be a whole number >= 0")
         for name in ("epochs", "batch_size", "threads"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise InvalidConfig(f"{name} must be a positive integer, not {v!r}")
+            check_count(name, getattr(self, name))
         if not self.lr > 0:
             raise InvalidConfig("lr must be > 0")
         if not 0 < self.fraction <= 1:
@@ -141,7 +140,7 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(train.threads)
-    ds = GraspDataset(dataset_dir)
+    GraspDataset(dataset_dir)  # not a dataset: InvalidDataset now, before any work
     settings = {"cvae": config.to_dict(), "train": dataclasses.asdict(train), "dataset": str(dataset_dir),
                 "dataset_hash": dataset_hash(dataset_dir), "hand": hand.name, "init": str(init) if init else None}
     settings_path = out / "settings.json"
@@ -149,8 +148,6 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
         before = json.loads(settings_path.read_text())
         if before != settings:  # the learning-rate schedule spans the epochs: they must match too
             raise InvalidConfig(f"{out}: holds a run with other settings ({settings_path}); use another --out, or the same settings to resume it")
-    from optigrasp.dataset import write_json_atomic
-
     write_json_atomic(settings_path, settings)
     started = provenance()  # the code the run started with (a resumed run: the code of this sitting)
     ts_path = out / "trainset.npz"

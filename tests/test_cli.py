@@ -58,7 +58,6 @@ def test_output_into_a_closed_pipe_is_not_an_error():
 
 def test_refine_writes_the_refined_grasps(tmp_path):
     """`optigrasp refine`: one refined grasp per input grasp, in a grasp file the judge reads."""
-    import pathlib
     import shutil
 
     from optigrasp import GraspSet

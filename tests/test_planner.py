@@ -134,7 +134,8 @@ def test_cloud_files_of_every_kind_are_read(tmp_path, box_cloud):
     trimesh.creation.box([0.05, 0.05, 0.05]).export(tmp_path / "m.obj")
     samples = read_cloud(tmp_path / "m.obj", mesh_samples=500, seed=3)
     assert samples.shape == (500, 3) and np.abs(samples).max() <= 0.025 + 1e-9
-    np.save(tmp_path / "obj.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with open(tmp_path / "obj.npy", "wb") as f:  # an .npy of Python objects: header only, no pickled payload written
+        np.lib.format.write_array_header_1_0(f, {"descr": "|O", "fortran_order": False, "shape": (1,)})
     with pytest.raises(InvalidPointCloud, match="obj.npy: cannot read"):
         read_cloud(tmp_path / "obj.npy")
     (tmp_path / "bad.pcd").write_text("VERSION 0.7\nFIELDS a b\n")

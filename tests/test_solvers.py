@@ -323,7 +323,6 @@ def test_refining_needs_the_grasps_hand_and_a_whole_number_of_workers(box):
 
 def test_feasible_grasp_in_contact_stays_close(allegro_problem):
     """A wrap of a cylinder (DexGraspBench accepts it) that is free of penetration and in contact."""
-    import pathlib
 
     cases = JUDGE_CASES
     g = GraspSet.load(cases / "allegro_cyl.npz")
