@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import pathlib
 import subprocess
 import sys
 
@@ -162,11 +163,16 @@ def test_ctrl_c_with_two_workers_is_one_line(tmp_path):
     from optigrasp import GraspSet
 
     g = GraspSet.load(JUDGE_CASES / "allegro_sphere.npz")
-    path = GraspSet.concatenate([g] * 4).save(tmp_path / "many.npz")
+    path = GraspSet.concatenate([g] * 40).save(tmp_path / "many.npz")  # 480 grasps: minutes of judging
     proc = subprocess.Popen([sys.executable, "-m", "optigrasp.cli", "eval", str(path), "--object", str(JUDGE_CASES / "sphere6cm.obj"),
                              "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                             env={**os.environ, "MUJOCO_GL": "egl"})
-    time.sleep(6.0)  # the workers are judging by now
+    children = pathlib.Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+    deadline = time.monotonic() + 90.0
+    while len(children.read_text().split()) < 2 and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert proc.poll() is None, "the judging ended before it could be interrupted"
+    time.sleep(2.0)  # both workers are judging by now
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
