@@ -135,6 +135,33 @@ def test_epsilon_closed_cases():
     assert epsilon_q1(p[:1], -p[:1] / 0.03, c, mu=0.5) == 0.0
 
 
+def _cube_face_contacts(a: float, b: float) -> tuple[np.ndarray, np.ndarray]:
+    """Two frictionless contacts on each face of a cube (half-size ``a``), offset by ±``b`` along
+    the next axis, pushing inward: face i gives the wrenches (∓e_i force, ±β e_k torque), with
+    β = b/√(a²+b²) and k = i × (i+1)."""
+    points, normals = [], []
+    for i in range(3):
+        for s in (1.0, -1.0):
+            for d in (b, -b):
+                points.append(s * a * np.eye(3)[i] + d * np.eye(3)[(i + 1) % 3])
+                normals.append(-s * np.eye(3)[i])
+    return np.array(points), np.array(normals)
+
+
+@pytest.mark.parametrize("b", [0.01, 0.05])
+def test_epsilon_matches_its_closed_form(b):
+    """The twelve wrenches form three rectangles (±1, ±β) in orthogonal planes of wrench space;
+    the inradius of their hull is min(1, β)/√3 (the support function |u_f| + β|u_t| minimised over
+    the unit sphere), wherever the object sits."""
+    a = 0.03
+    points, normals = _cube_face_contacts(a, b)
+    beta = b / np.hypot(a, b)
+    expected = min(1.0, beta) / np.sqrt(3.0)
+    assert epsilon_q1(points, normals, np.zeros(3), mu=0.0) == pytest.approx(expected, rel=1e-9)
+    shift = np.array([0.1, -0.2, 0.05])
+    assert epsilon_q1(points + shift, normals, shift, mu=0.0) == pytest.approx(expected, rel=1e-9)
+
+
 def test_penetration_volume_of_a_box_overlap(allegro):
     """The palm box pushed 10 mm into a 6 cm box object: overlap = 10 mm × the palm's face."""
     t, q, th = np.zeros(3), np.array([1.0, 0, 0, 0]), allegro.clip_joints(allegro.open_posture)
