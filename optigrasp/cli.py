@@ -358,13 +358,15 @@ def _cmd_plan(args) -> int:
 def _cmd_train(args) -> int:
     import shlex
 
+    command = "optigrasp " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and sys.argv[0].endswith("optigrasp") else None
+    if args.what == "completion":
+        return _train_completion(args, command)
     from optigrasp.hands import load_hand
     from optigrasp.prior.cvae import CVAEConfig
     from optigrasp.prior.train import TrainConfig, train_cvae
 
     hand = load_hand(args.hand)
     dataset = args.dataset or str(__import__("optigrasp.assets", fromlist=["path"]).path("datasets", hand.name))
-    command = "optigrasp " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and sys.argv[0].endswith("optigrasp") else None
     weights = dict(CVAEConfig().weights)
     for item in args.weight:
         name, eq, value = item.partition("=")
@@ -375,9 +377,21 @@ def _cmd_train(args) -> int:
         if weights[name] != weights[name]:
             raise _UsageError(f"train: --weight takes NAME=NUMBER; got {item!r}")
     config = CVAEConfig(encoder=args.encoder, latent=args.latent, weights=tuple(weights.items()))
-    train = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr, seed=args.seed, fraction=args.fraction, threads=args.threads,
+    train = TrainConfig(epochs=args.epochs or 60, batch_size=args.batch_size or 128, lr=args.lr, seed=args.seed, fraction=args.fraction, threads=args.threads,
                         kl_warmup_epochs=args.kl_warmup_epochs)
     path = train_cvae(hand, dataset, args.out, config, train, progress=sys.stderr.isatty(), command=command, init=args.init)
+    print(f"checkpoint {path} (sidecar {path.with_suffix('.json')})")
+    return 0
+
+
+def _train_completion(args, command: str | None) -> int:
+    from optigrasp.objects import resolve_object_names
+    from optigrasp.prior.completion_train import CompletionTrainConfig, ViewConfig, train_completion
+
+    objects = resolve_object_names(args.objects or "train")
+    views = ViewConfig(views_per_object=args.views_per_object, seed=args.seed)
+    train = CompletionTrainConfig(epochs=args.epochs or 25, batch_size=args.batch_size or 32, lr=args.lr, seed=args.seed, threads=args.threads)
+    path = train_completion(args.out, objects, views=views, train=train, progress=sys.stderr.isatty(), command=command)
     print(f"checkpoint {path} (sidecar {path.with_suffix('.json')})")
     return 0
 
@@ -487,13 +501,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON line (no progress)")
     p.set_defaults(func=_cmd_plan)
 
-    p = sub.add_parser("train", help="train a learned part (the grasp CVAE); resumable")
-    p.add_argument("what", choices=["cvae"])
-    p.add_argument("--hand", default="allegro")
-    p.add_argument("--dataset", help="grasp dataset folder (default: the bundled one of the hand)")
+    p = sub.add_parser("train", help="train a learned part (cvae: the grasp CVAE; completion: the point completion network); resumable")
+    p.add_argument("what", choices=["cvae", "completion"])
+    p.add_argument("--hand", default="allegro", help="cvae: the hand")
+    p.add_argument("--dataset", help="cvae: grasp dataset folder (default: the bundled one of the hand)")
+    p.add_argument("--objects", help="completion: an object set or comma-separated names (default: train)")
+    p.add_argument("--views-per-object", type=_positive_int, default=24, help="completion: depth views made of each object")
     p.add_argument("--out", required=True, help="run folder (created, or resumed)")
-    p.add_argument("--epochs", type=_positive_int, default=60)
-    p.add_argument("--batch-size", type=_positive_int, default=128)
+    p.add_argument("--epochs", type=_positive_int, help="default: 60 (cvae), 25 (completion)")
+    p.add_argument("--batch-size", type=_positive_int, help="default: 128 (cvae), 32 (completion)")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fraction", type=float, default=1.0, help="share of each object's grasps to train on")
