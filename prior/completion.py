@@ -243,8 +243,9 @@ def extrude_view(points, layers: int = 4) -> np.ndarray:
 
 def mirror_view(points) -> np.ndarray:
     """Geometric completion: the view reflected through the plane z = const (normal to the viewing
-    direction) half its smaller lateral extent behind its centroid, joined to the view."""
+    direction) a quarter of its smaller lateral extent behind its centroid (a sphere's centre), joined
+    to the view."""
     pts = check_view(points)
-    plane = pts[:, 2].mean() + 0.5 * _width(pts)
+    plane = pts[:, 2].mean() + 0.25 * _width(pts)
     mirrored = pts * [1.0, 1.0, -1.0] + [0.0, 0.0, 2.0 * plane]
     return np.concatenate([pts, mirrored])
