@@ -104,11 +104,21 @@ class GraspSampler:
         T_palm = open_poses[hand.palm_body]
         self.palm_centre = (T_palm[:3, :3] @ c.pos[palm].T).T.mean(0) + T_palm[:3, 3]
         self.palm_normal = T_palm[:3, :3] @ hand.palm_normal
+        # per taxonomy: the point of the hand (wrist frame) put on the object, and how deep
+        self.aims = []
+        for tax in hand.taxonomies:
+            if not tax.aim_bodies:
+                self.aims.append((self.palm_centre, 0.0))
+                continue
+            poses = hand.body_poses(np.zeros(3), np.array([1.0, 0, 0, 0]), hand.clip_joints(tax.end))
+            pts = [poses[b][:3, :3] @ c.pos[c.body == b].mean(0) + poses[b][:3, 3] for b in tax.aim_bodies]
+            self.aims.append((np.mean(pts, axis=0), tax.aim_depth_m))
         self.reach = np.array([float(np.max(np.linalg.norm(g.key_points, axis=1)) + g.radius) for g in hand.geoms])
         self.thumb = max(range(len(hand.fingers)), key=lambda f: "th" in hand.fingers[f].name.lower())
 
-    def wrist_pose(self, p: np.ndarray, n: np.ndarray, angle: float, standoff: float):
-        """Wrist pose putting the palm centre at p + standoff·n, palm normal −n, turned by ``angle`` about n."""
+    def wrist_pose(self, p: np.ndarray, n: np.ndarray, angle: float, standoff: float, aim: np.ndarray | None = None):
+        """Wrist pose putting the palm centre (or ``aim``, a wrist-frame point) at p + standoff·n,
+        palm normal −n, turned by ``angle`` about n."""
         a = -n / np.linalg.norm(n)
         b = self.palm_normal
         v = np.cross(b, a)
@@ -118,7 +128,7 @@ class GraspSampler:
         else:
             R0 = rotvec_to_matrix(v / s * np.arctan2(s, c))
         R = rotvec_to_matrix(a * angle) @ R0
-        t = p + standoff * n - R @ self.palm_centre
+        t = p + standoff * n - R @ (self.palm_centre if aim is None else aim)
         return t, matrix_to_quat(R), R
 
     def _min_distance(self, geom_ids, poses, cutoff: float) -> float:
@@ -180,8 +190,9 @@ class GraspSampler:
         p, n = obj.surface_points[i], obj.surface_normals[i]
         angle = 2 * np.pi * int(rng.integers(cfg.in_plane_rotations)) / cfg.in_plane_rotations
         tax = int(rng.integers(len(hand.taxonomies)))
+        aim, depth = self.aims[tax]
         for standoff in cfg.standoffs_m:
-            t, q, _ = self.wrist_pose(p, n, angle, standoff)
+            t, q, _ = self.wrist_pose(p, n, angle, standoff - depth, aim)
             closed = self.close(t, q, hand.taxonomies[tax])
             if closed is None:
                 continue

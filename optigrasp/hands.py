@@ -18,7 +18,7 @@ import numpy as np
 
 from optigrasp import assets
 from optigrasp.collision import HandGeom, hand_geoms
-from optigrasp.errors import InvalidGrasp, InvalidHandMetadata, UnknownHand
+from optigrasp.errors import InvalidGrasp, InvalidHandMetadata, UnknownBody, UnknownHand
 from optigrasp.kinematics.tree import KinematicTree
 from optigrasp.mjcf import ROOT_BODY, hand_spec_with_free_root, resolve_menagerie_xml
 
@@ -86,6 +86,8 @@ class Taxonomy:
     description: str
     start: np.ndarray
     end: np.ndarray
+    aim_bodies: tuple[int, ...] = ()  # bodies whose contact points, at ``end``, the sampler aims at the object (default: the palm's)
+    aim_depth_m: float = 0.0  # how far inside the object's surface that aim point goes, m
 
 
 @dataclasses.dataclass(frozen=True)
@@ -199,7 +201,12 @@ class HandModel:
                         raise InvalidHandMetadata(f"{self.name}: taxonomy {tname!r} {key} lacks joints {missing}")
                 start = np.clip([float(t["start"][n]) for n in names], self.joint_lower, self.joint_upper)
                 end = np.clip([float(t["end"][n]) for n in names], self.joint_lower, self.joint_upper)
-                taxonomies.append(Taxonomy(tname, t.get("description", ""), start, end))
+                aim = t.get("aim", {})
+                try:
+                    aim_bodies = tuple(self.tree.body_index(b) for b in aim.get("bodies", []))
+                except UnknownBody as e:
+                    raise InvalidHandMetadata(f"{self.name}: taxonomy {tname!r} aims at an unknown body ({e})") from None
+                taxonomies.append(Taxonomy(tname, t.get("description", ""), start, end, aim_bodies, float(aim.get("depth_m", 0.0))))
             self.taxonomies = tuple(taxonomies)
         except KeyError as e:
             raise InvalidHandMetadata(f"{self.name}: metadata lacks {e}") from None

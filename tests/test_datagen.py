@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import pathlib
 
 import numpy as np
 import pytest
 
+from optigrasp import assets
 from optigrasp.dataset import GraspDataset, shard_path
 from optigrasp.errors import InvalidDataset
 from optigrasp.evaluation import datagen
@@ -266,3 +268,63 @@ def test_no_grasp_is_repeated_across_shards(reference):
     assert with_grasps >= 2  # some object has grasps in several shards, or this would check nothing
     seeds = {object_seed(7, "x", k).generate_state(2).tobytes() for k in range(5)}
     assert len(seeds) == 5
+
+
+def test_shadow_taxonomies_respect_limits_and_couplings():
+    """Every Shadow synergy's start and end lie within the joint limits, hold J1 = J2 on each
+    finger (the tendon coupling) and close at least two fingers, the thumb among them."""
+    from optigrasp.hands import load_hand
+
+    hand = load_hand("shadow")
+    assert [t.name for t in hand.taxonomies] == ["power", "precision_pinch", "tripod", "lateral", "spherical"]
+    md = json.loads(assets.path("hands", "shadow.json").read_text())
+    thumb = next(f for f in hand.fingers if "th" in f.name)
+    for t in hand.taxonomies:
+        for posture in (md["taxonomies"][t.name]["start"], md["taxonomies"][t.name]["end"]):
+            q = np.array([posture[n] for n in hand.joint_names])
+            assert np.all(q >= hand.joint_lower) and np.all(q <= hand.joint_upper), t.name  # not clipped on loading
+            for c in hand.couplings:
+                assert q[c.follower] == pytest.approx(c.ratio * q[c.leader]), (t.name, hand.joint_names[c.follower])
+        moving = [f for f in hand.fingers if not np.allclose(t.start[list(f.joints)], t.end[list(f.joints)])]
+        assert thumb in moving and len(moving) >= 2, t.name
+
+
+@pytest.mark.slow
+def test_every_shadow_taxonomy_yields_accepted_grasps_that_refine_and_judge():
+    """On a training box, each synergy gives grasps the seed test accepts; one of them, refined by
+    the NLP, keeps its coupling and is judged end to end."""
+    from optigrasp.evaluation.datagen import generate_shard
+    from optigrasp.evaluation.judge import judge
+    from optigrasp.hands import load_hand
+    from optigrasp.objects import load_object
+    from optigrasp.solvers.refine import refine
+
+    hand = load_hand("shadow")
+    obj = load_object("box_t00")
+    sampler = GraspSampler(hand, obj)
+    grasps, taxes, per_tax = generate_shard(sampler, Judge(hand, obj, JudgeConfig(setting="seed")), np.random.SeedSequence(0), 120)
+    assert set(taxes.tolist()) == set(range(len(hand.taxonomies))), per_tax.tolist()
+    result = refine(hand, obj, grasps.subset([0]))
+    j = result.grasps.joints[0]
+    for c in hand.couplings:
+        assert j[c.follower] == pytest.approx(c.ratio * j[c.leader], abs=1e-6)
+    verdict = judge(hand, obj, result.grasps)
+    assert verdict.success.dtype == bool and len(verdict.success) == 1
+
+
+def test_a_taxonomy_aims_its_own_point_at_the_object():
+    """A synergy with an aim (Shadow's pinch: the thumb and index tips at its end posture) puts
+    that point, not the palm's centre, at the surface point minus the aim depth."""
+    from optigrasp.hands import load_hand
+    from optigrasp.objects import load_object
+
+    hand = load_hand("shadow")
+    s = GraspSampler(hand, load_object("cylinder_v00"), CFG)
+    pinch = [t.name for t in hand.taxonomies].index("precision_pinch")
+    aim, depth = s.aims[pinch]
+    assert depth == pytest.approx(0.015) and np.linalg.norm(aim - s.palm_centre) > 0.05  # out at the fingertips
+    p, n = np.array([0.1, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    t, q, R = s.wrist_pose(p, n, angle=0.3, standoff=0.02 - depth, aim=aim)
+    np.testing.assert_allclose(t + R @ aim, p + (0.02 - depth) * n, atol=1e-12)
+    power = [t.name for t in hand.taxonomies].index("power")
+    assert s.aims[power][1] == 0.0
