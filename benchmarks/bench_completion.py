@@ -3,7 +3,7 @@ planned from it are worth on the true mesh.
 
     python benchmarks/bench_completion.py [--objects validation] [--views 2] [--grasp-stride 1] [--num 4]
                                           [--methods none,extrude,mirror,learned] [--checkpoint PT] [--seed 0]
-                                          [--judge-workers 2] [--json OUT.json]
+                                          [--inputs PO,PC-learned,GT] [--judge-workers 2] [--json OUT.json]
 
 Views: ``--views`` single depth views of every object (``partial_view``, camera frame, origin at
 the view's centroid; camera distance 0.3-0.8 m, depth noise σ up to 2 mm, as in training; seeded
@@ -55,6 +55,7 @@ def main() -> int:
     parser.add_argument("--grasp-stride", type=int, default=1, help="plan grasps on every k-th object's first view (0: no grasps)")
     parser.add_argument("--num", type=int, default=4, help="grasps per plan_grasp call")
     parser.add_argument("--methods", default="none,extrude,mirror,learned")
+    parser.add_argument("--inputs", help="which grasp inputs to plan from (PO, PC-<method>, GT; default: all)")
     parser.add_argument("--checkpoint", help="a completion checkpoint (default: the shipped one)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--judge-workers", type=int, default=2)
@@ -67,7 +68,7 @@ def main() -> int:
     torch.set_num_threads(1)
     import trimesh
 
-    from optigrasp import load_hand, plan_grasp
+    from optigrasp import PlanConfig, load_hand, plan_grasp
     from optigrasp.evaluation.judge import judge
     from optigrasp.objects import load_object, object_path, resolve_object_names
     from optigrasp.prior import completion as C
@@ -115,6 +116,11 @@ def main() -> int:
         hand = load_hand(args.hand)
         inputs = {f"PC-{m}" if m != "none" else "PO": m for m in methods}
         inputs["GT"] = None
+        if args.inputs:
+            wanted = args.inputs.split(",")
+            if set(wanted) - set(inputs):
+                parser.error(f"unknown inputs {sorted(set(wanted) - set(inputs))}; inputs: {', '.join(inputs)}")
+            inputs = {k: v for k, v in inputs.items() if k in wanted}
         plan_grasp(views[names[0]][1], hand=hand, num_grasps=1, view="complete", verify=None, seed=args.seed)  # warm-up
         for label, m in inputs.items():
             rec = {"success": [], "pen_mm": [], "seconds": 0.0, "returned": 0}
@@ -123,7 +129,8 @@ def main() -> int:
                 if m is None:
                     g = plan_grasp(gt, hand=hand, num_grasps=args.num, view="complete", seed=args.seed)
                 else:
-                    g = plan_grasp(view.points, hand=hand, num_grasps=args.num, view="partial", completion=m, seed=args.seed)
+                    g = plan_grasp(view.points, hand=hand, num_grasps=args.num, view="partial", completion=m, seed=args.seed,
+                                   config=PlanConfig(completion_checkpoint=args.checkpoint))
                 rec["seconds"] += g.meta["seconds"]["total"]
                 rec["returned"] += len(g)
                 if len(g):
@@ -139,7 +146,8 @@ def main() -> int:
                              "within_1mm": float(np.mean(p <= 1.0)) if len(p) else None,
                              "seconds_per_returned_grasp": rec["seconds"] / max(1, rec["returned"])}
         for label in grasps:
-            grasps[label]["share_of_gt"] = grasps[label]["success"] / grasps["GT"]["success"] if grasps["GT"]["success"] else None
+            gt = grasps.get("GT", {}).get("success")
+            grasps[label]["share_of_gt"] = grasps[label]["success"] / gt if gt else None
 
     print()
     print(f"{'method':10s} {'CD-L1 mm':>9s} {'CD-L2 mm²':>10s} {'F@5mm':>6s} {'ms/view':>8s}")

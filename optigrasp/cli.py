@@ -56,7 +56,7 @@ def _cmd_demo(args) -> int:
     print(f"planning {args.num} {hand.name} grasps for {name} from {what}")
     say = lambda line: print(f"  {line}", file=sys.stderr, flush=True)  # noqa: E731
     grasps = plan_grasp(cloud, hand=hand, num_grasps=args.num, view="partial" if args.view == "single" else "complete",
-                        seed=args.seed, workers=args.workers, progress=say)
+                        completion=args.completion, seed=args.seed, workers=args.workers, progress=say)
     on_mesh = grasps.transformed(to_mesh)  # from the cloud's frame to the mesh's
     obj = load_object(name)
     verdict = judge(hand, obj, on_mesh, workers=args.workers)
@@ -326,7 +326,7 @@ def _cmd_plan(args) -> int:
 
     view = "partial" if args.partial else "complete" if args.complete else "auto"
     say = None if args.json else (lambda line: print(f"optigrasp plan: {line}", file=sys.stderr, flush=True))
-    grasps = plan_grasp(args.input, hand=args.hand, num_grasps=args.num, view=view, prior=args.prior,
+    grasps = plan_grasp(args.input, hand=args.hand, num_grasps=args.num, view=view, completion=args.completion, prior=args.prior,
                         refine=args.refine, verify=None if args.no_verify else "mujoco", seed=args.seed,
                         time_budget_s=args.time_budget, workers=args.workers, progress=say)
     src = pathlib.Path(args.input)
@@ -406,6 +406,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hand", default="allegro")
     p.add_argument("--num", type=_positive_int, default=4, help="grasps to plan (default 4)")
     p.add_argument("--view", choices=["single", "complete"], default="single", help="one depth view (default) or the whole surface")
+    p.add_argument("--completion", choices=["learned", "extrude", "mirror", "none"], default="learned",
+                   help="how the single view is completed (default: the learned network)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=_positive_int, default=1)
     p.add_argument("--out", default="optigrasp-demo", help="folder for the picture (default: optigrasp-demo)")
@@ -491,6 +493,8 @@ def build_parser() -> argparse.ArgumentParser:
     group = p.add_mutually_exclusive_group()
     group.add_argument("--partial", action="store_true", help="the cloud is a single view")
     group.add_argument("--complete", action="store_true", help="the cloud covers the whole object")
+    p.add_argument("--completion", choices=["learned", "extrude", "mirror", "none"], default="learned",
+                   help="how a single view (camera frame, z away from the camera) is completed (default: the learned network)")
     p.add_argument("--prior", choices=["cvae", "sampling"], default="cvae")
     p.add_argument("--refine", choices=["nlp", "none"], default="nlp")
     p.add_argument("--no-verify", action="store_true", help="skip the MuJoCo check of each grasp")

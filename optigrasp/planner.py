@@ -9,15 +9,17 @@ The stages, each timed (``grasps.meta["seconds"]``):
    (:class:`~optigrasp.cloud.PointCloud`);
 2. **view**: ``view="auto"`` scores how much of the cloud one viewpoint sees
    (:func:`optigrasp.views.single_view_score`) and calls it a single view above
-   ``SINGLE_VIEW_THRESHOLD``. Point completion is not built yet: a single view is planned on as it
-   is (the geometry holds only the visible surface, made solid behind it), and ``meta["view"]``
-   says so; ``view="complete"`` on such a cloud asks for the completion that is missing and is
-   refused;
-3. **geometry**: :meth:`ObjectGeometry.from_cloud` (surface normals, convex pieces);
-4. **prior**: ``candidates`` × ``num_grasps`` coarse grasps from the CVAE (``prior="cvae"``,
+   ``SINGLE_VIEW_THRESHOLD``; ``view="partial"`` or ``"complete"`` says so instead;
+3. **completion** (single views only): the view, in its camera frame (z away from the camera),
+   is completed (``completion="learned"``: :func:`optigrasp.prior.completion.complete_cloud`;
+   ``"extrude"``, ``"mirror"``: geometric guesses; ``"none"``: planned on as it is); the view's
+   own points are kept beside the completion's, and the grasp keeps ``partial_clearance_m`` from
+   the completed geometry instead of ``grasp_clearance_m``;
+4. **geometry**: :meth:`ObjectGeometry.from_cloud` (surface normals, convex pieces);
+5. **prior**: ``candidates`` × ``num_grasps`` coarse grasps from the CVAE (``prior="cvae"``,
    :class:`optigrasp.prior.GraspPrior`) or the sampling baseline (``prior="sampling"``);
-5. **refine**: the NLP (``refine="nlp"``) or nothing (``"none"``);
-6. **verify**: each refined grasp replayed in MuJoCo against the cloud's geometry
+6. **refine**: the NLP (``refine="nlp"``) or nothing (``"none"``);
+7. **verify**: each refined grasp replayed in MuJoCo against the cloud's geometry
    (``verify="mujoco"``, the fc protocol), or not (``verify=None``).
 
 Candidates go through refine and verify in chunks (the first of ``num_grasps``, later ones sized
@@ -41,13 +43,14 @@ import numpy as np
 
 from optigrasp.checks import check_count, check_workers
 from optigrasp.cloud import PointCloud
-from optigrasp.errors import InvalidConfig, InvalidPointCloud
+from optigrasp.errors import InvalidConfig
 
-__all__ = ["plan_grasp", "PlanConfig", "PRIORS", "REFINERS", "VIEWS"]
+__all__ = ["plan_grasp", "PlanConfig", "PRIORS", "REFINERS", "VIEWS", "COMPLETIONS"]
 
 PRIORS = ("cvae", "sampling")
 REFINERS = ("nlp", "none")
 VIEWS = ("auto", "complete", "partial")
+COMPLETIONS = ("learned", "extrude", "mirror", "none")  # as optigrasp.prior.completion.COMPLETIONS (which needs torch)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,6 +67,13 @@ class PlanConfig:
             geometry only approximates the object between its points: on complete clouds of 17
             validation objects, 91 % of the grasps were within 1 mm of the true mesh at the
             NLP's 0.5 mm, 97 % at 2 mm, 100 % at 3 mm (benchmarks/bench_plan.py).
+        partial_clearance_m: ``grasp_clearance_m`` for a completed single view. Default 0.5 mm (the
+            NLP's own): the completion's error (~4 mm Chamfer) already keeps many hidden-side
+            contacts off the true surface (such grasps slip), and a wider clearance adds to it; on
+            views of 8 training objects, 37.5 % held on the true mesh at 0.5 mm against 28.1 % at
+            3 mm, and all within 1 mm of it (97 % at 3 mm).
+        completion_checkpoint: a completion network's checkpoint (``completion="learned"``;
+            default: the shipped one).
     """
 
     candidates: int = 4
@@ -71,12 +81,18 @@ class PlanConfig:
     duplicate_m: float = 0.01
     duplicate_deg: float = 15.0
     refine_fields: tuple = (("grasp_clearance_m", 0.003),)
+    partial_clearance_m: float = 0.0005
+    completion_checkpoint: str | None = None
 
     def __post_init__(self):
         for name in ("candidates", "sampling_attempts"):
             check_count(name, getattr(self, name))
         if not (self.duplicate_m >= 0 and self.duplicate_deg >= 0):
             raise InvalidConfig("duplicate_m and duplicate_deg must be >= 0")
+        if not self.partial_clearance_m >= 0:
+            raise InvalidConfig("partial_clearance_m must be >= 0")
+        if self.completion_checkpoint is not None:
+            object.__setattr__(self, "completion_checkpoint", str(self.completion_checkpoint))
         from optigrasp.solvers.config import RefineConfig
 
         object.__setattr__(self, "refine_fields", tuple((str(k), v) for k, v in dict(self.refine_fields).items()))
@@ -114,8 +130,8 @@ def _distinct(order: np.ndarray, wrist_pos: np.ndarray, wrist_quat: np.ndarray, 
     return kept
 
 
-def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto", prior: str = "cvae", refine: str = "nlp",
-               verify: str | None = "mujoco", seed: int = 0, time_budget_s: float | None = None, workers: int = 1,
+def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto", completion: str = "learned", prior: str = "cvae",
+               refine: str = "nlp", verify: str | None = "mujoco", seed: int = 0, time_budget_s: float | None = None, workers: int = 1,
                config: PlanConfig | None = None, progress=None):
     """Grasps of ``hand`` for the object seen as ``cloud``, in the cloud's frame (a GraspSet).
 
@@ -124,7 +140,9 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
             a mesh file gives surface samples).
         hand: a hand name or a HandModel.
         num_grasps: how many grasps to return (fewer if fewer distinct ones were found).
-        view: ``auto`` (decide), ``partial`` (a single view), ``complete``.
+        view: ``auto`` (decide), ``partial`` (a single view, in its camera frame: z away from the
+            camera), ``complete``.
+        completion: how a single view is completed: ``learned``, ``extrude``, ``mirror``, ``none``.
         prior: ``cvae`` or ``sampling``.
         refine: ``nlp`` or ``none``.
         verify: ``mujoco`` or None.
@@ -141,6 +159,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     config = config or PlanConfig()
     check_count("num_grasps", num_grasps)
     _choice("view", view, VIEWS)
+    _choice("completion", completion, COMPLETIONS)
     _choice("prior", prior, PRIORS)
     if refine == "learned":
         raise InvalidConfig("refine='learned' (the learned refinement network) is not built yet; use 'nlp' or 'none'")
@@ -167,20 +186,29 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
 
     score, _ = single_view_score(points)
     single = score >= SINGLE_VIEW_THRESHOLD
-    if view == "complete" and single:
-        raise InvalidPointCloud(
-            f"the cloud looks like a single view ({100 * score:.0f} % of it visible from one viewpoint) and point completion "
-            "is not built yet; pass view='partial' to plan on the visible surface"
-        )
     decided = view if view != "auto" else ("partial" if single else "complete")
-    view_info = {"asked": view, "decided": decided, "single_view_score": score, "completed": False}
+    completed = decided == "partial" and completion != "none"
+    view_info = {"asked": view, "decided": decided, "single_view_score": score, "completed": completed,
+                 "completion": completion if decided == "partial" else None}
     lap("view", t0)
     say(f"view: {decided} ({100 * score:.0f} % visible from one viewpoint)")
 
     t0 = time.perf_counter()
+    planned_on = points
+    if completed:
+        from optigrasp.prior import completion as completion_module
+
+        model = completion_module.load_completion(config.completion_checkpoint) if completion == "learned" else None
+        method = {"learned": lambda p: np.concatenate([p, model.complete(p, seed=seed)]),
+                  "extrude": completion_module.extrude_view, "mirror": completion_module.mirror_view}[completion]
+        planned_on = method(points)
+        say(f"completion: {len(points)} view points + {len(planned_on) - len(points)} completed ({completion})")
+    lap("completion", t0)
+
+    t0 = time.perf_counter()
     from optigrasp.geometry import ObjectGeometry
 
-    geometry = ObjectGeometry.from_cloud(points)
+    geometry = ObjectGeometry.from_cloud(planned_on)
     lap("geometry", t0)
     say(f"geometry: {len(geometry.pieces)} convex pieces")
 
@@ -189,7 +217,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     if prior == "cvae":
         from optigrasp.prior.sampler import shipped_prior
 
-        candidates = shipped_prior(hand).sample(points, n_candidates, seed=seed)
+        candidates = shipped_prior(hand).sample(planned_on, n_candidates, seed=seed)
     else:
         from optigrasp.evaluation.datagen import sample_grasps
 
@@ -203,7 +231,10 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         from optigrasp.solvers.config import RefineConfig
         from optigrasp.solvers.refine import refine as run_refine
 
-        refine_config = RefineConfig.for_hand(hand, dict(config.refine_fields))
+        fields = dict(config.refine_fields)
+        if completed:
+            fields["grasp_clearance_m"] = config.partial_clearance_m
+        refine_config = RefineConfig.for_hand(hand, fields)
     chunks, done, verified, all_grasps = [], 0, 0, None
     rows = {"status": [], "grip": [], "passed": [], "refined_ok": []}
     iterations = []
@@ -272,7 +303,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     total = time.perf_counter() - t_start
     meta = {
         "producer": "plan_grasp", "hand": hand.name, "seed": int(seed), "num_grasps": int(num_grasps),
-        "prior": prior, "refine": refine, "verify": verify, "workers": int(workers), "time_budget_s": time_budget_s,
+        "prior": prior, "refine": refine, "completion": view_info["completion"], "verify": verify, "workers": int(workers), "time_budget_s": time_budget_s,
         "view": view_info, "config": dataclasses.asdict(config), "seconds": {**seconds, "total": total},
         "candidates": int(len(candidates)), "candidates_processed": int(done), "verified_distinct": int(verified),
         "ipopt_iterations_mean": float(np.mean(iterations)) if iterations else None,

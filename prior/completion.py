@@ -35,7 +35,7 @@ from optigrasp.errors import InvalidConfig, InvalidPointCloud
 
 __all__ = [
     "KIND", "COMPLETIONS", "CompletionConfig", "CompletionNet", "CompletionModel", "chamfer", "complete_cloud",
-    "extrude_view", "mirror_view", "shipped_completion", "check_view", "MIN_VIEW_POINTS", "SCALE_M",
+    "extrude_view", "mirror_view", "shipped_completion", "load_completion", "check_view", "MIN_VIEW_POINTS", "SCALE_M",
 ]
 
 KIND = "completion"
@@ -209,12 +209,26 @@ class CompletionModel:
         return fine[0].double().numpy() * SCALE_M + centre
 
 
-@functools.lru_cache(maxsize=None)
-def shipped_completion() -> CompletionModel:
-    """The completion network shipped in assets/checkpoints (loaded once per process)."""
-    from optigrasp.prior.checkpoint import shipped_checkpoint
+SHIPPED_NAME = "views"  # assets/checkpoints/completion_views.pt: one network for every hand
 
-    return CompletionModel.load(shipped_checkpoint(KIND, "views"))
+
+@functools.lru_cache(maxsize=8)
+def load_completion(path=None) -> CompletionModel:
+    """The completion network at ``path``, or (None) the one shipped in assets/checkpoints; each
+    loaded once per process."""
+    from optigrasp import assets
+    from optigrasp.errors import InvalidCheckpoint
+
+    if path is None:
+        path = assets.path("checkpoints", f"{KIND}_{SHIPPED_NAME}.pt")
+        if not path.is_file():
+            raise InvalidCheckpoint(f"no shipped completion checkpoint ({path.name}); train one with `optigrasp train completion`")
+    return CompletionModel.load(path)
+
+
+def shipped_completion() -> CompletionModel:
+    """The completion network shipped in assets/checkpoints."""
+    return load_completion(None)
 
 
 def complete_cloud(points, seed: int = 0, model: CompletionModel | None = None) -> np.ndarray:

@@ -33,14 +33,12 @@ from optigrasp.dataset import write_json_atomic
 from optigrasp.errors import InvalidConfig
 from optigrasp.grasps import atomic_write_npz
 from optigrasp.prior.checkpoint import atomic_torch_save, save_checkpoint
-from optigrasp.prior.completion import KIND, SCALE_M, CompletionConfig, CompletionNet, chamfer, subset
+from optigrasp.prior.completion import KIND, SCALE_M, SHIPPED_NAME, CompletionConfig, CompletionNet, chamfer, subset
 from optigrasp.provenance import provenance
 
-__all__ = ["ViewConfig", "CompletionTrainConfig", "make_views", "train_completion", "NAME"]
+__all__ = ["ViewConfig", "CompletionTrainConfig", "make_views", "train_completion"]
 
 log = logging.getLogger(__name__)
-
-NAME = "views"  # the shipped checkpoint is completion_views.pt: one network for every hand
 
 
 @dataclasses.dataclass(frozen=True)
@@ -268,4 +266,4 @@ def train_completion(out_dir, objects: list[str], config: CompletionConfig | Non
         "train_objects": int(len(objects) - n_val), "val_objects": int(n_val), "train_views": int(len(train_pairs)),
         "final_val_chamfer_l1_mm": val, "command": command, "provenance": started,
     }
-    return save_checkpoint(out / f"{KIND}_{NAME}.pt", net.state_dict(), sidecar)
+    return save_checkpoint(out / f"{KIND}_{SHIPPED_NAME}.pt", net.state_dict(), sidecar)

@@ -110,3 +110,28 @@ def test_one_training_epoch_lowers_the_chamfer(tmp_path):
     assert (tmp_path / "run" / "views" / "box_v00.npz").stat().st_mtime_ns == before
     with pytest.raises(InvalidConfig, match="other settings"):
         train_completion(tmp_path / "run", ["box_v00", "sphere_v00"], config, views, train, progress=False)
+
+
+def test_the_shipped_network_completes_views_of_objects_it_never_saw():
+    """On views of validation objects, the shipped completion is closer to the true surface than
+    the view alone (symmetric Chamfer-L1), and its points reach the hidden side."""
+    from scipy.spatial import cKDTree
+
+    from optigrasp.objects import object_path
+
+    model = C.shipped_completion()
+    assert model.sidecar["kind"] == C.KIND and model.config == C.CompletionConfig()
+    gains = []
+    for i, name in enumerate(["box_v00", "cylinder_v00", "blob_500", "mug_v00"]):
+        mesh = trimesh.load(object_path(name), force="mesh")
+        view = partial_view(mesh, seed=10 + i)
+        T = np.linalg.inv(view.cloud_to_object)
+        truth = trimesh.sample.sample_surface(mesh, 4096, seed=i)[0] @ T[:3, :3].T + T[:3, 3]
+
+        def chamfer_mm(points):
+            return 500 * (cKDTree(truth).query(points)[0].mean() + cKDTree(points).query(truth)[0].mean())
+
+        full = C.complete_cloud(view.points, seed=0)
+        gains.append(chamfer_mm(view.points) - chamfer_mm(full))
+        assert full[:, 2].max() > view.points[:, 2].max() + 0.01, name  # behind what the camera saw
+    assert min(gains) > 0 and np.mean(gains) > 1.0, gains

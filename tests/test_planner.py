@@ -80,9 +80,35 @@ def test_a_single_view_is_recognised(box_cloud):
 
     view = partial_view(trimesh.load(object_path("box_v00"), force="mesh"), seed=1)
     grasps = optigrasp.plan_grasp(view.points, num_grasps=1, refine="none", verify=None)
-    assert grasps.meta["view"]["decided"] == "partial" and not grasps.meta["view"]["completed"]
-    with pytest.raises(InvalidPointCloud, match="single view.*completion is not built"):
-        optigrasp.plan_grasp(view.points, view="complete")
+    assert grasps.meta["view"]["decided"] == "partial" and grasps.meta["view"]["completion"] == "learned"
+    assert grasps.meta["view"]["completed"] and "completion" in grasps.meta["seconds"]
+    raw = optigrasp.plan_grasp(view.points, num_grasps=1, refine="none", verify=None, completion="none")
+    assert raw.meta["view"]["decided"] == "partial" and not raw.meta["view"]["completed"]
+    told = optigrasp.plan_grasp(view.points, num_grasps=1, refine="none", verify=None, view="complete")
+    assert told.meta["view"]["decided"] == "complete" and told.meta["view"]["completion"] is None
+    with pytest.raises(InvalidConfig, match="completion must be one of"):
+        optigrasp.plan_grasp(view.points, completion="poisson")
+
+
+def test_a_completed_view_is_solid_behind_what_the_camera_sees():
+    """The learned completion adds the far side: the prior's candidates then surround the object,
+    and the grasps' geometry reaches behind the view (here: the box's hidden back face)."""
+    from optigrasp.objects import object_path
+    from optigrasp.prior.completion import complete_cloud
+    from optigrasp.views import partial_view
+
+    mesh = trimesh.load(object_path("box_v00"), force="mesh")
+    view = partial_view(mesh, seed=1)
+    full = complete_cloud(view.points)
+    truth = trimesh.sample.sample_surface(mesh, 4096, seed=0)[0]
+    to_cloud = np.linalg.inv(view.cloud_to_object)
+    truth = truth @ to_cloud[:3, :3].T + to_cloud[:3, 3]
+    from scipy.spatial import cKDTree
+
+    # most of the hidden surface (farther from the camera than every seen point) is within 1 cm of the completion
+    hidden = truth[truth[:, 2] > view.points[:, 2].max()]
+    assert len(hidden) > 100 and np.mean(cKDTree(full).query(hidden)[0] < 0.01) > 0.8
+    assert np.mean(cKDTree(view.points).query(hidden)[0] < 0.01) < 0.5  # which the view alone does not reach
 
 
 @pytest.mark.parametrize("cloud,error,match", [
