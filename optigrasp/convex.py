@@ -31,7 +31,8 @@ SHIPPED_PIECES_DIR = assets.path("objects", "pieces")
 
 @dataclasses.dataclass(frozen=True)
 class CoacdConfig:
-    """Settings of coacd's approximate convex decomposition.
+    """Settings of coacd's approximate convex decomposition: coacd's own defaults, which DexGraspBench
+    uses, so that both judges collide the same pieces.
 
     Attributes:
         threshold: concavity threshold (dimensionless, of the normalized mesh); lower = more pieces.
@@ -42,8 +43,8 @@ class CoacdConfig:
     """
 
     threshold: float = 0.05
-    preprocess_resolution: int = 40
-    mcts_iterations: int = 100
+    preprocess_resolution: int = 50
+    mcts_iterations: int = 150
     mcts_max_depth: int = 3
     mcts_nodes: int = 20
     max_convex_hull: int = -1
