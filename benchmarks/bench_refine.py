@@ -2,10 +2,14 @@
 
     python benchmarks/bench_refine.py [--max-grasps K] [--rows default,seed,delta,wrench] [--row NAME=JSON] [--no-jit]
                                       [--perturbation-seed S[,S...]] [--judge-workers N] [--json] [--per-grasp OUT.npz]
+                                      [--dataset DIR] [--per-object K] [--object-stride S]
 
 Coarse grasps, two sets: (1) the grasps of assets/benchmarks/allegro_validation_grasps (made
 by ``optigrasp datagen`` on 30 validation objects, seed 1; they passed the seed test) and (2)
-DexGraspBench's hand-built reference grasps (tests/data/judge-cases); each grasp
+DexGraspBench's hand-built reference grasps (tests/data/judge-cases); ``--dataset`` takes
+another dataset's grasps instead of (1) (e.g. assets/datasets/allegro: the training objects, never
+used for choosing the defaults; ``--per-object 1 --object-stride 2`` spreads them over the
+objects); each grasp
 perturbed once (fixed seed) by a wrist translation N(0, 1.5 cm) per axis clipped to 3 cm, a
 wrist rotation N(0, 8°) per axis and joint noise N(0, 0.1 rad) — seeds within 3 cm of the
 object (``--perturbation-seed``, default 2026, fixes the draw; several seeds pool their
@@ -60,6 +64,8 @@ def main() -> int:
                         help="grasps to perturb (any hand's dataset, e.g. assets/datasets/leap: training objects)")
     parser.add_argument("--judge-cases", type=pathlib.Path, default=ROOT / "tests" / "data" / "judge-cases",
                         help="also refine DexGraspBench's hand-built reference grasps (perturbed the same way), if present")
+    parser.add_argument("--per-object", type=int, help="at most this many grasps of each object (default: all, in order, until --max-grasps)")
+    parser.add_argument("--object-stride", type=int, default=1, help="every k-th object of the dataset")
     parser.add_argument("--max-grasps", type=int, default=150)
     parser.add_argument("--perturbation-seed", default="2026",
                         help="seed of the perturbations (another value draws an independent set of coarse grasps); "
@@ -122,13 +128,13 @@ def main() -> int:
     for draw in draws:  # each draw perturbs the same grasps once more; the sets pool them
         rng = np.random.default_rng(draw)
         total = 0
-        for obj_name in ds.objects:
+        for obj_name in list(ds.objects)[:: args.object_stride]:
             shards = [ds.load_shard(obj_name, k) for k in ds.shard_indices(obj_name)]
             grasp_sets = [s.grasps for s in shards if len(s.grasps)]
             if not grasp_sets:
                 continue
             g = GraspSet.concatenate(grasp_sets)
-            g = g.subset(slice(0, max(0, min(len(g), args.max_grasps - total))))
+            g = g.subset(slice(0, max(0, min(len(g), args.per_object or len(g), args.max_grasps - total))))
             if len(g) == 0:
                 break
             sets[set_name].append((obj_name, lambda name=obj_name: load_object(name), g, perturbed_seeds(hand, g, rng)))
