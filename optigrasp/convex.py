@@ -111,22 +111,40 @@ def _coacd(vertices: np.ndarray, faces: np.ndarray, config: CoacdConfig, seed: i
 def _coacd_guarded(vertices: np.ndarray, faces: np.ndarray, config: CoacdConfig) -> list[np.ndarray]:
     """coacd in a child process: coacd aborts the process on some meshes ("unexpected code path
     was hit"); then it is retried with the next seed, a finer preprocessing resolution, and
-    without preprocessing, before giving up."""
-    import concurrent.futures
-    import multiprocessing
-    from concurrent.futures.process import BrokenProcessPool
+    without preprocessing, before giving up. The child is a fresh interpreter (``python -m
+    optigrasp.convex IN OUT``), neither forked nor spawned by multiprocessing: coacd's OpenMP
+    threads hang in a child forked from a process whose OpenMP pool has run (torch's, once a
+    network has), and multiprocessing's spawn would re-import the caller's main module."""
+    import subprocess
+    import sys
+    import tempfile
 
     res = config.preprocess_resolution
     # the last try skips coacd's manifold preprocessing, which is where the aborts come from;
     # the mesh is watertight already (ObjectGeometry.from_mesh checks it)
     tries = ((config.seed, res, "auto"), (config.seed + 1, res, "auto"), (config.seed, res + 10, "auto"), (config.seed, res, "off"))
-    for seed, resolution, preprocess in tries:
-        with concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("fork")) as pool:
-            try:
-                return pool.submit(_coacd, vertices, faces, config, seed, resolution, preprocess).result()
-            except BrokenProcessPool:
-                log.warning("coacd crashed (seed %d, resolution %d, preprocess %s); retrying", seed, resolution, preprocess)
+    with tempfile.TemporaryDirectory(prefix="optigrasp-coacd-") as tmp:
+        job, out = pathlib.Path(tmp) / "job.npz", pathlib.Path(tmp) / "pieces.npz"
+        for seed, resolution, preprocess in tries:
+            settings = {**dataclasses.asdict(config), "seed": seed, "preprocess_resolution": resolution, "preprocess_mode": preprocess}
+            np.savez(job, vertices=vertices, faces=faces, settings=np.array(json.dumps(settings)))
+            done = subprocess.run([sys.executable, "-m", "optigrasp.convex", str(job), str(out)], capture_output=True, text=True)
+            if done.returncode == 0 and out.is_file():
+                return _load(out)
+            log.warning("coacd crashed (seed %d, resolution %d, preprocess %s): %s; retrying", seed, resolution, preprocess,
+                        (done.stderr.strip().splitlines() or ["no message"])[-1])
     raise InvalidMesh(f"coacd failed on this mesh {len(tries)} times (seeds and resolutions varied); simplify or repair the mesh")
+
+
+def _run_job(job: pathlib.Path, out: pathlib.Path) -> None:
+    """The child's side of :func:`_coacd_guarded`: read the mesh and settings, write the pieces."""
+    with np.load(job, allow_pickle=False) as data:
+        vertices, faces, settings = data["vertices"], data["faces"], json.loads(str(data["settings"]))
+    mode = settings.pop("preprocess_mode")
+    seed, resolution = settings.pop("seed"), settings.pop("preprocess_resolution")
+    pieces = _coacd(vertices, faces, CoacdConfig(**settings, seed=seed, preprocess_resolution=resolution), seed, resolution, mode)
+    # float64 here: the parent stores them as float32 like every other piece file
+    np.savez(out, vertices=np.concatenate(pieces), counts=np.array([len(p) for p in pieces]))
 
 
 def decompose(mesh: trimesh.Trimesh, config: CoacdConfig | None = None, write_to: pathlib.Path | None = None) -> list[np.ndarray]:
@@ -155,3 +173,9 @@ def decompose(mesh: trimesh.Trimesh, config: CoacdConfig | None = None, write_to
     # read back: the same pieces, bit for bit, whether computed now or found by a later lookup
     # (the file keeps float32), so that results do not depend on the cache's state
     return _load(target)
+
+
+if __name__ == "__main__":
+    import sys
+
+    _run_job(pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2]))

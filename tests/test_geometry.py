@@ -233,3 +233,24 @@ def test_bad_meshes_are_refused_with_the_file_named(tmp_path):
     open_box.export(leaky)
     with pytest.raises(InvalidMesh, match=rf"{leaky}: mesh is not watertight"):
         ObjectGeometry.from_mesh(leaky)
+
+
+def test_convex_decomposition_after_torch_has_run(tmp_path):
+    """coacd runs in a fresh interpreter: after a network has run (torch's OpenMP pool is up) a
+    decomposition neither hangs (as in a forked child) nor needs the caller's main-module guard
+    (as in a spawned one). The script below has no such guard."""
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "script.py"
+    script.write_text(
+        "import torch, trimesh\n"
+        "x = torch.randn(256, 256); (x @ x).sum()\n"
+        "from optigrasp.geometry import ObjectGeometry\n"
+        "print(len(ObjectGeometry.from_mesh(trimesh.creation.annulus(0.02, 0.04, 0.03)).pieces))\n"
+    )
+    env = {**os.environ, "OPTIGRASP_CACHE_DIR": str(tmp_path / "cache")}
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300, env=env)
+    assert done.returncode == 0, done.stderr
+    assert int(done.stdout.split()[-1]) > 1
