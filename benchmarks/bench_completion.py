@@ -79,13 +79,9 @@ def main() -> int:
     if unknown:
         parser.error(f"unknown methods {unknown}; methods: {', '.join(C.COMPLETIONS)}")
     model = C.CompletionModel.load(args.checkpoint) if args.checkpoint else (C.shipped_completion() if "learned" in methods else None)
-    run = {
-        "none": lambda p: p,
-        "extrude": C.extrude_view,
-        "mirror": C.mirror_view,
-        "learned": lambda p: np.concatenate([p, model.complete(p, seed=args.seed)]),
-    }
-    only = {"learned": lambda p: model.complete(p, seed=args.seed)}  # the completion's own points, for its figures
+    def figures_cloud(m: str, points: np.ndarray) -> np.ndarray:
+        # the learned completion's figures are of its own 2048 points; the others' of the view and what they add
+        return model.complete(points, seed=args.seed) if m == "learned" else C.complete_view(points, m)
     names = resolve_object_names(args.objects)
     views = {}
     rows = {m: {"cd_l1_mm": [], "cd_l2_mm2": [], "f_score_5mm": [], "seconds": []} for m in methods}
@@ -103,7 +99,7 @@ def main() -> int:
                 views[name] = (view, gt_obj @ to_cloud[:3, :3].T + to_cloud[:3, 3])
             for m in methods:
                 t0 = time.perf_counter()
-                pred = only.get(m, run[m])(view.points)
+                pred = figures_cloud(m, view.points)
                 rows[m]["seconds"].append(time.perf_counter() - t0)
                 for key, value in surface_metrics(pred, truth).items():
                     rows[m][key].append(value)

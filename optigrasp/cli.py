@@ -16,6 +16,7 @@ import sys
 __all__ = ["main"]
 
 from optigrasp.errors import OptigraspError
+from optigrasp.planner import COMPLETIONS
 
 log = logging.getLogger("optigrasp")
 
@@ -406,7 +407,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hand", default="allegro")
     p.add_argument("--num", type=_positive_int, default=4, help="grasps to plan (default 4)")
     p.add_argument("--view", choices=["single", "complete"], default="single", help="one depth view (default) or the whole surface")
-    p.add_argument("--completion", choices=["learned", "extrude", "mirror", "none"], default="learned",
+    p.add_argument("--completion", choices=COMPLETIONS, default="learned",
                    help="how the single view is completed (default: the learned network)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=_positive_int, default=1)
@@ -493,7 +494,7 @@ def build_parser() -> argparse.ArgumentParser:
     group = p.add_mutually_exclusive_group()
     group.add_argument("--partial", action="store_true", help="the cloud is a single view")
     group.add_argument("--complete", action="store_true", help="the cloud covers the whole object")
-    p.add_argument("--completion", choices=["learned", "extrude", "mirror", "none"], default="learned",
+    p.add_argument("--completion", choices=COMPLETIONS, default="learned",
                    help="how a single view (camera frame, z away from the camera) is completed (default: the learned network)")
     p.add_argument("--prior", choices=["cvae", "sampling"], default="cvae")
     p.add_argument("--refine", choices=["nlp", "none"], default="nlp")

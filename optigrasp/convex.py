@@ -126,7 +126,7 @@ def _coacd_guarded(vertices: np.ndarray, faces: np.ndarray, config: CoacdConfig)
     with tempfile.TemporaryDirectory(prefix="optigrasp-coacd-") as tmp:
         job, out = pathlib.Path(tmp) / "job.npz", pathlib.Path(tmp) / "pieces.npz"
         for seed, resolution, preprocess in tries:
-            settings = {**dataclasses.asdict(config), "seed": seed, "preprocess_resolution": resolution, "preprocess_mode": preprocess}
+            settings = {"config": dataclasses.asdict(config), "seed": seed, "resolution": resolution, "preprocess": preprocess}
             np.savez(job, vertices=vertices, faces=faces, settings=np.array(json.dumps(settings)))
             done = subprocess.run([sys.executable, "-m", "optigrasp.convex", str(job), str(out)], capture_output=True, text=True)
             if done.returncode == 0 and out.is_file():
@@ -140,9 +140,7 @@ def _run_job(job: pathlib.Path, out: pathlib.Path) -> None:
     """The child's side of :func:`_coacd_guarded`: read the mesh and settings, write the pieces."""
     with np.load(job, allow_pickle=False) as data:
         vertices, faces, settings = data["vertices"], data["faces"], json.loads(str(data["settings"]))
-    mode = settings.pop("preprocess_mode")
-    seed, resolution = settings.pop("seed"), settings.pop("preprocess_resolution")
-    pieces = _coacd(vertices, faces, CoacdConfig(**settings, seed=seed, preprocess_resolution=resolution), seed, resolution, mode)
+    pieces = _coacd(vertices, faces, CoacdConfig(**settings["config"]), settings["seed"], settings["resolution"], settings["preprocess"])
     # float64 here: the parent stores them as float32 like every other piece file
     np.savez(out, vertices=np.concatenate(pieces), counts=np.array([len(p) for p in pieces]))
 

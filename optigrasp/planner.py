@@ -50,7 +50,7 @@ __all__ = ["plan_grasp", "PlanConfig", "PRIORS", "REFINERS", "VIEWS", "COMPLETIO
 PRIORS = ("cvae", "sampling")
 REFINERS = ("nlp", "none")
 VIEWS = ("auto", "complete", "partial")
-COMPLETIONS = ("learned", "extrude", "mirror", "none")  # as optigrasp.prior.completion.COMPLETIONS (which needs torch)
+COMPLETIONS = ("learned", "extrude", "mirror", "none")  # optigrasp.prior.completion.complete_view
 
 
 @dataclasses.dataclass(frozen=True)
@@ -196,12 +196,10 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     t0 = time.perf_counter()
     planned_on = points
     if completed:
-        from optigrasp.prior import completion as completion_module
+        from optigrasp.prior.completion import complete_view, load_completion
 
-        model = completion_module.load_completion(config.completion_checkpoint) if completion == "learned" else None
-        method = {"learned": lambda p: np.concatenate([p, model.complete(p, seed=seed)]),
-                  "extrude": completion_module.extrude_view, "mirror": completion_module.mirror_view}[completion]
-        planned_on = method(points)
+        model = load_completion(config.completion_checkpoint) if completion == "learned" else None
+        planned_on = complete_view(points, completion, seed=seed, model=model)
         say(f"completion: {len(points)} view points + {len(planned_on) - len(points)} completed ({completion})")
     lap("completion", t0)
 

@@ -9,16 +9,17 @@ order than the hand it is loaded for is refused (:class:`~optigrasp.errors.Inval
 from __future__ import annotations
 
 import json
+import logging
 import pathlib
 
 import torch
 
 from optigrasp import assets
 from optigrasp.dataset import write_json_atomic
-from optigrasp.errors import InvalidCheckpoint
+from optigrasp.errors import InvalidCheckpoint, InvalidConfig
 from optigrasp.grasps import atomic_write
 
-__all__ = ["save_checkpoint", "load_checkpoint", "shipped_checkpoint", "atomic_torch_save"]
+__all__ = ["save_checkpoint", "load_checkpoint", "shipped_checkpoint", "atomic_torch_save", "claim_run", "TrainingState"]
 
 
 def atomic_torch_save(obj, path) -> pathlib.Path:
@@ -76,3 +77,39 @@ def shipped_checkpoint(kind: str, hand_name: str) -> pathlib.Path:
             f" (train one with `optigrasp train {kind}` and load it by path)"
         )
     return path
+
+
+def claim_run(out, settings: dict) -> pathlib.Path:
+    """Make the run folder ``out`` and record ``settings`` in its settings.json; a folder holding a
+    run of other settings is refused (InvalidConfig): its schedule and data would not continue."""
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "settings.json"
+    if path.is_file() and json.loads(path.read_text()) != json.loads(json.dumps(settings)):
+        raise InvalidConfig(f"{out}: holds a run with other settings ({path}); use another --out, or the same settings to resume it")
+    write_json_atomic(path, settings)
+    return out
+
+
+class TrainingState:
+    """The resume point of a training run, ``state.pt`` in its folder: model, optimizer, scheduler
+    and the epochs finished, written atomically after every epoch."""
+
+    def __init__(self, out, model, optimizer, scheduler):
+        self.path = pathlib.Path(out) / "state.pt"
+        self.model, self.optimizer, self.scheduler = model, optimizer, scheduler
+
+    def resume(self) -> int:
+        """Load the state if there is one; the number of epochs already finished."""
+        if not self.path.is_file():
+            return 0
+        state = torch.load(self.path, map_location="cpu", weights_only=True)
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        logging.getLogger(__name__).info("resuming after epoch %d", int(state["epoch"]))
+        return int(state["epoch"])
+
+    def save(self, epochs_done: int) -> None:
+        atomic_torch_save({"model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+                           "scheduler": self.scheduler.state_dict(), "epoch": epochs_done}, self.path)

@@ -15,9 +15,9 @@ view is centred on its centroid and divided by a fixed 0.1 m (not by its own siz
 depth behind a view depends on the object's size, which the network should see).
 
 Geometric baselines that need no network: :func:`extrude_view` (the visible surface swept
-back along the camera rays by the view's smaller lateral extent: a visual-hull fill behind what
-is seen) and :func:`mirror_view` (reflection through the plane behind the view, normal to the
-viewing direction). The planner chooses among ``COMPLETIONS`` by name.
+back along the viewing direction by the view's smaller lateral extent: a visual-hull fill behind
+what is seen) and :func:`mirror_view` (reflection through the plane behind the view, normal to the
+viewing direction). :func:`complete_view` runs any of ``COMPLETIONS`` by name, for the planner.
 """
 
 from __future__ import annotations
@@ -32,14 +32,15 @@ from torch import nn
 
 from optigrasp.checks import check_count
 from optigrasp.errors import InvalidConfig, InvalidPointCloud
+from optigrasp.planner import COMPLETIONS  # the names live where the planner, which needs no torch, reads them
+from optigrasp.prior.cvae import _mlp
 
 __all__ = [
-    "KIND", "COMPLETIONS", "CompletionConfig", "CompletionNet", "CompletionModel", "chamfer", "complete_cloud",
+    "KIND", "COMPLETIONS", "CompletionConfig", "CompletionNet", "CompletionModel", "chamfer", "complete_cloud", "complete_view",
     "extrude_view", "mirror_view", "shipped_completion", "load_completion", "check_view", "MIN_VIEW_POINTS", "SCALE_M",
 ]
 
 KIND = "completion"
-COMPLETIONS = ("learned", "extrude", "mirror", "none")
 SCALE_M = 0.1  # clouds are divided by this before the network (a fixed metric scale)
 MIN_VIEW_POINTS = 32  # fewer points than this do not describe a view
 MAX_VIEW_EXTENT_M = 1.0  # the bundled objects are 3-30 cm; a larger view is in other units or a scene
@@ -87,15 +88,6 @@ class CompletionConfig:
             return cls(**d)
         except TypeError as e:
             raise InvalidConfig(f"completion config: {e}") from None
-
-
-def _mlp(sizes: list[int], last_activation: bool = False) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
-        layers.append(nn.Linear(a, b))
-        if i < len(sizes) - 2 or last_activation:
-            layers.append(nn.ReLU())
-    return nn.Sequential(*layers)
 
 
 class CompletionNet(nn.Module):
@@ -184,8 +176,9 @@ class CompletionModel:
     def load(cls, path) -> "CompletionModel":
         """From a checkpoint (``.pt`` and its ``.json``); InvalidCheckpoint if it is not a completion one
         or its tensors do not fit its config."""
-        from optigrasp.errors import InvalidCheckpoint
         from optigrasp.prior.checkpoint import load_checkpoint
+
+        from optigrasp.errors import InvalidCheckpoint
 
         state, side = load_checkpoint(path, KIND)
         try:
@@ -263,3 +256,18 @@ def mirror_view(points) -> np.ndarray:
     plane = pts[:, 2].mean() + 0.25 * _width(pts)
     mirrored = pts * [1.0, 1.0, -1.0] + [0.0, 0.0, 2.0 * plane]
     return np.concatenate([pts, mirrored])
+
+
+def complete_view(points, method: str, seed: int = 0, model: CompletionModel | None = None) -> np.ndarray:
+    """The view's points and those ``method`` (one of ``COMPLETIONS``) adds behind them: the cloud
+    the planner builds a completed view's geometry from (``none``: the view alone)."""
+    if method == "learned":
+        pts = check_view(points)
+        return np.concatenate([pts, (model or shipped_completion()).complete(pts, seed=seed)])
+    if method == "extrude":
+        return extrude_view(points)
+    if method == "mirror":
+        return mirror_view(points)
+    if method == "none":
+        return check_view(points)
+    raise InvalidConfig(f"completion must be one of {', '.join(repr(c) for c in COMPLETIONS)}; got {method!r}")

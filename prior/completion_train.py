@@ -29,10 +29,9 @@ import torch
 from tqdm import tqdm
 
 from optigrasp.checks import check_count
-from optigrasp.dataset import write_json_atomic
 from optigrasp.errors import InvalidConfig
 from optigrasp.grasps import atomic_write_npz
-from optigrasp.prior.checkpoint import atomic_torch_save, save_checkpoint
+from optigrasp.prior.checkpoint import TrainingState, claim_run, save_checkpoint
 from optigrasp.prior.completion import KIND, SCALE_M, SHIPPED_NAME, CompletionConfig, CompletionNet, chamfer, subset
 from optigrasp.provenance import provenance
 
@@ -200,16 +199,10 @@ def train_completion(out_dir, objects: list[str], config: CompletionConfig | Non
     train = train or CompletionTrainConfig()
     if len(objects) < 2:
         raise InvalidConfig("completion training needs at least two objects (one is held out for validation)")
-    out = pathlib.Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(train.threads)
     settings = {"completion": config.to_dict(), "views": dataclasses.asdict(views), "train": dataclasses.asdict(train),
                 "objects": list(objects)}
-    settings_path = out / "settings.json"
-    if settings_path.is_file():
-        if json.loads(settings_path.read_text()) != json.loads(json.dumps(settings)):
-            raise InvalidConfig(f"{out}: holds a run with other settings ({settings_path}); use another --out, or the same settings to resume it")
-    write_json_atomic(settings_path, settings)
+    out = claim_run(out_dir, settings)
     started = provenance()
     sets = _view_sets(out, list(objects), views, progress)
     order = np.random.default_rng(train.seed).permutation(len(objects))
@@ -220,15 +213,8 @@ def train_completion(out_dir, objects: list[str], config: CompletionConfig | Non
     opt = torch.optim.Adam(net.parameters(), lr=train.lr)
     steps = int(np.ceil(len(train_pairs) / train.batch_size))
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=train.epochs * steps, eta_min=train.lr / 20)
-    start = 0
-    state_path = out / "state.pt"
-    if state_path.is_file():
-        state = torch.load(state_path, map_location="cpu", weights_only=True)
-        net.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        start = int(state["epoch"])
-        log.info("resuming after epoch %d", start)
+    state = TrainingState(out, net, opt, sched)
+    start = state.resume()
     val = None
     for epoch in range(start, train.epochs):
         t0 = time.perf_counter()
@@ -249,8 +235,7 @@ def train_completion(out_dir, objects: list[str], config: CompletionConfig | Non
             bar.set_postfix(loss=f"{loss.item() * SCALE_M * 1000:.2f} mm")
         val = evaluate(net, sets, val_pairs, config, train, train.seed)
         seconds = time.perf_counter() - t0
-        atomic_torch_save({"model": net.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "epoch": epoch + 1},
-                          state_path)
+        state.save(epoch + 1)
         line = {"epoch": epoch + 1, "seconds": round(seconds, 2), "train_loss_mm": total / len(train_pairs) * SCALE_M * 1000, "val": val}
         with open(out / "log.jsonl", "a") as f:
             f.write(json.dumps(line) + "\n")

@@ -26,9 +26,9 @@ import torch
 from tqdm import tqdm
 
 from optigrasp.checks import check_count
-from optigrasp.dataset import GraspDataset, write_json_atomic
+from optigrasp.dataset import GraspDataset
 from optigrasp.errors import InvalidConfig
-from optigrasp.prior.checkpoint import atomic_torch_save, save_checkpoint
+from optigrasp.prior.checkpoint import TrainingState, claim_run, save_checkpoint
 from optigrasp.prior.cvae import LOSS_NAMES, CVAEConfig, GraspCodec, GraspCVAE, HandPoints, cvae_losses
 from optigrasp.prior.data import TrainingSet, augment, build_training_set, dataset_hash
 from optigrasp.prior.sampler import KIND
@@ -137,18 +137,11 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
     """
     config = config or CVAEConfig()
     train = train or TrainConfig()
-    out = pathlib.Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(train.threads)
     GraspDataset(dataset_dir)  # not a dataset: InvalidDataset now, before any work
     settings = {"cvae": config.to_dict(), "train": dataclasses.asdict(train), "dataset": str(dataset_dir),
                 "dataset_hash": dataset_hash(dataset_dir), "hand": hand.name, "init": str(init) if init else None}
-    settings_path = out / "settings.json"
-    if settings_path.is_file():
-        before = json.loads(settings_path.read_text())
-        if before != settings:  # the learning-rate schedule spans the epochs: they must match too
-            raise InvalidConfig(f"{out}: holds a run with other settings ({settings_path}); use another --out, or the same settings to resume it")
-    write_json_atomic(settings_path, settings)
+    out = claim_run(out_dir, settings)  # the learning-rate schedule spans the epochs: they must match too
     started = provenance()  # the code the run started with (a resumed run: the code of this sitting)
     ts_path = out / "trainset.npz"
     if ts_path.is_file():
@@ -173,15 +166,8 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
     opt = torch.optim.Adam(model.parameters(), lr=train.lr)
     steps_per_epoch = int(np.ceil(len(train_set) / train.batch_size))
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=train.epochs * steps_per_epoch, eta_min=train.lr / 20)
-    start = 0
-    state_path = out / "state.pt"
-    if state_path.is_file():
-        state = torch.load(state_path, map_location="cpu", weights_only=True)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        start = int(state["epoch"])
-        log.info("resuming after epoch %d", start)
+    state = TrainingState(out, model, opt, sched)
+    start = state.resume()
     log_path = out / "log.jsonl"
     val = None
     for epoch in range(start, train.epochs):
@@ -210,7 +196,7 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
         train_losses["total"] = sum(config.weight(n) * train_losses[n] for n in LOSS_NAMES)
         val = evaluate(model, hand_points, codec, val_set, config, train.seed)
         seconds = time.perf_counter() - t0
-        atomic_torch_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "epoch": epoch + 1}, state_path)
+        state.save(epoch + 1)
         line = {"epoch": epoch + 1, "seconds": round(seconds, 2), "train": train_losses, "val": val}
         with open(log_path, "a") as f:
             f.write(json.dumps(line) + "\n")
