@@ -165,6 +165,7 @@ class LearnedRefiner:
         self.hand_points = HandPoints(hand)
         self.sidecar = sidecar
         self.config = model.config
+        self._cloud = (None, None)  # (geometry, its tensors): a planner refines chunk after chunk on one geometry
 
     @classmethod
     def load(cls, hand="allegro", path=None) -> "LearnedRefiner":
@@ -190,13 +191,17 @@ class LearnedRefiner:
 
     def cloud_tensors(self, obj) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
         """(points, normals) of ``obj``'s surface samples in their canonical frame, (1, n, 3) each, and that frame's pose."""
+        if self._cloud[0] is obj:
+            return self._cloud[1]
         pts, nrm = obj.surface_points, obj.surface_normals
         keep = farthest_point_sampling(pts, min(self.config.n_points, len(pts)))
         pts, nrm = pts[keep], nrm[keep]
         T = principal_frame(pts)
         R, c = T[:3, :3], T[:3, 3]
         f = lambda a: torch.tensor(np.ascontiguousarray(a), dtype=torch.float32)[None]  # noqa: E731
-        return f((pts - c) @ R), f(nrm @ R), T
+        tensors = (f((pts - c) @ R), f(nrm @ R), T)
+        self._cloud = (obj, tensors)
+        return tensors
 
     @torch.no_grad()
     def refine(self, obj, grasps: GraspSet, steps: int = 1) -> GraspSet:

@@ -152,6 +152,17 @@ def test_refinement_checkpoints_of_another_kind_hand_or_size_are_refused(tiny_re
         LearnedRefiner.load(refiner.hand, other)
 
 
+def test_the_shipped_refinement_network_loads_and_is_small():
+    from optigrasp import assets
+
+    path = assets.path("checkpoints", f"{KIND}_allegro.pt")
+    assert path.stat().st_size < 20e6
+    refiner = LearnedRefiner.load("allegro")
+    side = refiner.sidecar
+    assert side["hand"] == "allegro" and side["command"].startswith("optigrasp train refine")
+    assert torch.load(path, weights_only=True).keys() == refiner.model.state_dict().keys()
+
+
 @pytest.mark.slow
 def test_refine_training_resumes_where_it_stopped(tmp_path, allegro, monkeypatch):
     """A run killed during its second epoch and started again ends with the weights of a run that was never stopped."""
