@@ -16,7 +16,7 @@ import sys
 __all__ = ["main"]
 
 from optigrasp.errors import OptigraspError
-from optigrasp.planner import COMPLETIONS
+from optigrasp.planner import COMPLETIONS, REFINERS
 
 log = logging.getLogger("optigrasp")
 
@@ -277,14 +277,40 @@ def _cmd_export(args) -> int:
     return 0
 
 
-def _cmd_datagen(args) -> int:
+def _command_line() -> str | None:
+    """The command as typed (recorded with what it makes), when run as ``optigrasp``."""
     import shlex
 
+    return "optigrasp " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and sys.argv[0].endswith("optigrasp") else None
+
+
+def _cmd_ablation(args) -> int:
+    from optigrasp.evaluation.ablation import QUICK, AblationConfig, run_ablation
+    from optigrasp.objects import resolve_object_names
+
+    names = resolve_object_names(args.objects or "validation")
+    if args.quick and not args.objects:
+        names = names[: QUICK["n_objects"]]
+    per_object = args.per_object or (QUICK["per_object"] if args.quick else 8)
+    attempts = args.sampling_attempts or (QUICK["sampling_attempts"] if args.quick else 150)
+    config = AblationConfig(objects=tuple(names), hand=args.hand, per_object=per_object, sampling_attempts=attempts,
+                            seed=args.seed, judge_workers=args.workers)
+    say = (lambda line: print(line, file=sys.stderr, flush=True))
+    rows = run_ablation(config, args.out, progress=say, command=_command_line())
+    for r in rows:
+        if r["refine"] in ("none", "learned x2", "nlp", "learned+nlp"):
+            fc = "—" if r["fc_success"] is None else f"{100 * r['fc_success']:.1f} %"
+            print(f"{r['input']:3s} {r['prior']:9s} {r['refine']:12s} fc {fc:>8s}  ({r['n_grasps']} grasps)")
+    print(f"report: {args.out}/ablation.md, ablation.json, success_vs_seconds.png, penetration.png")
+    return 0
+
+
+def _cmd_datagen(args) -> int:
     from optigrasp.evaluation.datagen import run_datagen
     from optigrasp.objects import resolve_object_names
 
     names = resolve_object_names(args.objects)
-    command = "optigrasp " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and sys.argv[0].endswith("optigrasp") else None
+    command = _command_line()
     info = run_datagen(
         args.hand, names, args.out, per_object=args.per_object, seed=args.seed, workers=args.workers,
         backend=args.backend, progress=sys.stderr.isatty(), command=command,
@@ -357,19 +383,30 @@ def _cmd_plan(args) -> int:
 
 
 def _cmd_train(args) -> int:
-    import shlex
-
-    command = "optigrasp " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv and sys.argv[0].endswith("optigrasp") else None
+    command = _command_line()
     if args.what == "completion":
         return _train_completion(args, command)
+    if args.what == "refine":
+        return _train_refine(args, command)
     from optigrasp.hands import load_hand
     from optigrasp.prior.cvae import CVAEConfig
     from optigrasp.prior.train import TrainConfig, train_cvae
 
     hand = load_hand(args.hand)
     dataset = args.dataset or str(__import__("optigrasp.assets", fromlist=["path"]).path("datasets", hand.name))
-    weights = dict(CVAEConfig().weights)
-    for item in args.weight:
+    weights = _weights(CVAEConfig().weights, args.weight)
+    config = CVAEConfig(encoder=args.encoder, latent=args.latent, weights=tuple(weights.items()))
+    train = TrainConfig(epochs=args.epochs or 60, batch_size=args.batch_size or 128, lr=args.lr, seed=args.seed, fraction=args.fraction, threads=args.threads,
+                        kl_warmup_epochs=args.kl_warmup_epochs)
+    path = train_cvae(hand, dataset, args.out, config, train, progress=sys.stderr.isatty(), command=command, init=args.init)
+    print(f"checkpoint {path} (sidecar {path.with_suffix('.json')})")
+    return 0
+
+
+def _weights(defaults, items) -> dict:
+    """The loss weights ``defaults`` with the command line's NAME=NUMBER items over them."""
+    weights = dict(defaults)
+    for item in items:
         name, eq, value = item.partition("=")
         try:
             weights[name] = float(value) if eq else float("nan")
@@ -377,10 +414,20 @@ def _cmd_train(args) -> int:
             weights[name] = float("nan")
         if weights[name] != weights[name]:
             raise _UsageError(f"train: --weight takes NAME=NUMBER; got {item!r}")
-    config = CVAEConfig(encoder=args.encoder, latent=args.latent, weights=tuple(weights.items()))
-    train = TrainConfig(epochs=args.epochs or 60, batch_size=args.batch_size or 128, lr=args.lr, seed=args.seed, fraction=args.fraction, threads=args.threads,
-                        kl_warmup_epochs=args.kl_warmup_epochs)
-    path = train_cvae(hand, dataset, args.out, config, train, progress=sys.stderr.isatty(), command=command, init=args.init)
+    return weights
+
+
+def _train_refine(args, command: str | None) -> int:
+    from optigrasp.hands import load_hand
+    from optigrasp.prior.refine_net import RefineNetConfig
+    from optigrasp.prior.refine_train import RefineTrainConfig, train_refine
+
+    hand = load_hand(args.hand)
+    dataset = args.dataset or str(__import__("optigrasp.assets", fromlist=["path"]).path("datasets", hand.name))
+    config = RefineNetConfig(weights=tuple(_weights(RefineNetConfig().weights, args.weight).items()))
+    train = RefineTrainConfig(epochs=args.epochs or 20, steps_per_epoch=args.steps_per_epoch, batch_size=args.batch_size or 64, lr=args.lr,
+                              seed=args.seed, threads=args.threads)
+    path = train_refine(hand, dataset, args.out, config, train, prior_checkpoint=args.prior, progress=sys.stderr.isatty(), command=command)
     print(f"checkpoint {path} (sidecar {path.with_suffix('.json')})")
     return 0
 
@@ -497,7 +544,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--completion", choices=COMPLETIONS, default="learned",
                    help="how a single view (camera frame, z away from the camera) is completed (default: the learned network)")
     p.add_argument("--prior", choices=["cvae", "sampling"], default="cvae")
-    p.add_argument("--refine", choices=["nlp", "none"], default="nlp")
+    p.add_argument("--refine", choices=list(REFINERS), default="nlp")
     p.add_argument("--no-verify", action="store_true", help="skip the MuJoCo check of each grasp")
     p.add_argument("--time-budget", type=_positive_float, help="seconds after which no new candidates are started")
     p.add_argument("--seed", type=int, default=0)
@@ -506,22 +553,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON line (no progress)")
     p.set_defaults(func=_cmd_plan)
 
-    p = sub.add_parser("train", help="train a learned part (cvae: the grasp CVAE; completion: the point completion network); resumable")
-    p.add_argument("what", choices=["cvae", "completion"])
-    p.add_argument("--hand", default="allegro", help="cvae: the hand")
-    p.add_argument("--dataset", help="cvae: grasp dataset folder (default: the bundled one of the hand)")
+    p = sub.add_parser("ablation", help="learned against optimized refinement: both priors, every refinement, GT/PC/PO inputs; "
+                       "judged on the true meshes; resumable")
+    p.add_argument("--quick", action="store_true", help="three validation objects, 4 grasps each (about 10 minutes)")
+    p.add_argument("--objects", help="a set name or comma-separated object names (default: validation)")
+    p.add_argument("--hand", default="allegro")
+    p.add_argument("--per-object", type=_positive_int, help="grasps per prior, object and input (default 8; --quick 4)")
+    p.add_argument("--sampling-attempts", type=_positive_int, help="attempts of the sampling baseline per object and input (default 150; --quick 60)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=_positive_int, default=1, help="judge processes")
+    p.add_argument("--out", required=True, help="report folder (created, or resumed)")
+    p.set_defaults(func=_cmd_ablation)
+
+    p = sub.add_parser("train", help="train a learned part (cvae: the grasp CVAE; completion: the point completion network; "
+                       "refine: the learned refinement network); resumable")
+    p.add_argument("what", choices=["cvae", "completion", "refine"])
+    p.add_argument("--hand", default="allegro", help="cvae, refine: the hand")
+    p.add_argument("--dataset", help="cvae: grasp dataset folder; refine: the dataset whose objects it trains on (default: the bundled one of the hand)")
     p.add_argument("--objects", help="completion: an object set or comma-separated names (default: train)")
     p.add_argument("--views-per-object", type=_positive_int, default=24, help="completion: depth views made of each object")
     p.add_argument("--out", required=True, help="run folder (created, or resumed)")
-    p.add_argument("--epochs", type=_positive_int, help="default: 60 (cvae), 25 (completion)")
-    p.add_argument("--batch-size", type=_positive_int, help="default: 128 (cvae), 32 (completion)")
+    p.add_argument("--epochs", type=_positive_int, help="default: 60 (cvae), 25 (completion), 20 (refine)")
+    p.add_argument("--batch-size", type=_positive_int, help="default: 128 (cvae), 32 (completion), 64 (refine)")
+    p.add_argument("--steps-per-epoch", type=_positive_int, default=100, help="refine: optimizer steps per epoch")
+    p.add_argument("--prior", help="refine: the CVAE checkpoint whose samples it learns to refine (default: the shipped one)")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fraction", type=float, default=1.0, help="share of each object's grasps to train on")
     p.add_argument("--encoder", choices=["bps", "pointnet"], default="bps")
     p.add_argument("--latent", type=_positive_int, default=4)
     p.add_argument("--threads", type=_positive_int, default=2)
-    p.add_argument("--weight", action="append", default=[], metavar="LOSS=W", help="a loss weight (kl, hand, joint, contact_h2o, contact_o2h, penetration); repeatable")
+    p.add_argument("--weight", action="append", default=[], metavar="LOSS=W", help="a loss weight (cvae: kl, hand, joint, contact_h2o, contact_o2h, penetration; "
+                   "refine: contact, penetration, distance); repeatable")
     p.add_argument("--init", help="start from the weights of this CVAE checkpoint (fine-tuning)")
     p.add_argument("--kl-warmup-epochs", type=int, default=5, help="epochs over which the KL weight ramps up (0 when fine-tuning)")
     p.set_defaults(func=_cmd_train)

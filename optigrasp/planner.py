@@ -18,7 +18,9 @@ The stages, each timed (``grasps.meta["seconds"]``):
 4. **geometry**: :meth:`ObjectGeometry.from_cloud` (surface normals, convex pieces);
 5. **prior**: ``candidates`` × ``num_grasps`` coarse grasps from the CVAE (``prior="cvae"``,
    :class:`optigrasp.prior.GraspPrior`) or the sampling baseline (``prior="sampling"``);
-6. **refine**: the NLP (``refine="nlp"``) or nothing (``"none"``);
+6. **refine**: the NLP (``refine="nlp"``), the learned refinement network
+   (``"learned"``: :class:`optigrasp.prior.refine_net.LearnedRefiner`, ``learned_steps`` steps),
+   the learned steps as the NLP's starting point (``"learned+nlp"``), or nothing (``"none"``);
 7. **verify**: each refined grasp replayed in MuJoCo against the cloud's geometry
    (``verify="mujoco"``, the fc protocol), or not (``verify=None``).
 
@@ -30,7 +32,8 @@ lies within ``duplicate_m`` and ``duplicate_deg`` of a better one is dropped. St
 ``verified`` (passed the judge), ``failed_<reason>`` (the judge's reason: ``dropped``,
 ``initial_penetration``, ``unstable``), or the refinement's status (``penetration``,
 ``no_contact``, ``solver_failed``: such grasps are not replayed, as they rank below every ok
-one; without verification also ``ok``; ``unrefined`` with neither).
+one; without verification also ``ok``, ``learned`` after the learned steps alone, ``unrefined``
+with no refinement).
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ from optigrasp.errors import InvalidConfig
 __all__ = ["plan_grasp", "PlanConfig", "PRIORS", "REFINERS", "VIEWS", "COMPLETIONS"]
 
 PRIORS = ("cvae", "sampling")
-REFINERS = ("nlp", "none")
+REFINERS = ("nlp", "learned", "learned+nlp", "none")
 VIEWS = ("auto", "complete", "partial")
 COMPLETIONS = ("learned", "extrude", "mirror", "none")  # optigrasp.prior.completion.complete_view
 
@@ -74,6 +77,8 @@ class PlanConfig:
             3 mm, and all within 1 mm of it (97 % at 3 mm).
         completion_checkpoint: a completion network's checkpoint (``completion="learned"``;
             default: the shipped one).
+        learned_steps: steps of the learned refinement (1–3; ``refine="learned"``, ``"learned+nlp"``).
+        refine_checkpoint: the learned refinement's checkpoint (default: the shipped one).
     """
 
     candidates: int = 4
@@ -83,6 +88,8 @@ class PlanConfig:
     refine_fields: tuple = (("grasp_clearance_m", 0.003),)
     partial_clearance_m: float = 0.0005
     completion_checkpoint: str | None = None
+    learned_steps: int = 2
+    refine_checkpoint: str | None = None
 
     def __post_init__(self):
         for name in ("candidates", "sampling_attempts"):
@@ -91,8 +98,11 @@ class PlanConfig:
             raise InvalidConfig("duplicate_m and duplicate_deg must be >= 0")
         if not self.partial_clearance_m >= 0:
             raise InvalidConfig("partial_clearance_m must be >= 0")
-        if self.completion_checkpoint is not None:
-            object.__setattr__(self, "completion_checkpoint", str(self.completion_checkpoint))
+        if not (isinstance(self.learned_steps, int) and 1 <= self.learned_steps <= 3):
+            raise InvalidConfig(f"learned_steps must be 1, 2 or 3; got {self.learned_steps!r}")
+        for name in ("completion_checkpoint", "refine_checkpoint"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, str(getattr(self, name)))
         from optigrasp.solvers.config import RefineConfig
 
         object.__setattr__(self, "refine_fields", tuple((str(k), v) for k, v in dict(self.refine_fields).items()))
@@ -144,7 +154,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
             camera), ``complete``.
         completion: how a single view is completed: ``learned``, ``extrude``, ``mirror``, ``none``.
         prior: ``cvae`` or ``sampling``.
-        refine: ``nlp`` or ``none``.
+        refine: ``nlp``, ``learned``, ``learned+nlp`` or ``none``.
         verify: ``mujoco`` or None.
         seed: the one source of randomness (prior samples, sampler, mesh-file samples).
         time_budget_s: stop starting new chunks after this many seconds (None: no limit).
@@ -153,7 +163,8 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         progress: a callable taking one line of text per stage (e.g. ``print`` to stderr), or None.
 
     Raises:
-        InvalidPointCloud, UnknownHand, InvalidConfig, InvalidCheckpoint (no prior for the hand).
+        InvalidPointCloud, UnknownHand, InvalidConfig, InvalidCheckpoint (no prior, or no learned
+        refinement, for the hand).
     """
     t_start = time.perf_counter()
     config = config or PlanConfig()
@@ -161,8 +172,6 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     _choice("view", view, VIEWS)
     _choice("completion", completion, COMPLETIONS)
     _choice("prior", prior, PRIORS)
-    if refine == "learned":
-        raise InvalidConfig("refine='learned' (the learned refinement network) is not built yet; use 'nlp' or 'none'")
     _choice("refine", refine, REFINERS)
     _choice("verify", verify, ("mujoco", None))
     if time_budget_s is not None and not (isinstance(time_budget_s, (int, float)) and time_budget_s > 0):
@@ -225,7 +234,11 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
 
     from optigrasp.grasps import GraspSet
 
-    if refine == "nlp":
+    if refine.startswith("learned"):
+        from optigrasp.prior.refine_net import LearnedRefiner, shipped_refiner
+
+        refiner = shipped_refiner(hand) if config.refine_checkpoint is None else LearnedRefiner.load(hand, config.refine_checkpoint)
+    if refine.endswith("nlp"):
         from optigrasp.solvers.config import RefineConfig
         from optigrasp.solvers.refine import refine as run_refine
 
@@ -249,12 +262,15 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         chunk = candidates.subset(np.arange(done, min(len(candidates), done + max(1, size))))
         done += len(chunk)
         t0 = time.perf_counter()
-        if refine == "nlp":
+        if refine.startswith("learned"):
+            chunk = refiner.refine(geometry, chunk, steps=config.learned_steps)
+        if refine.endswith("nlp"):
             result = run_refine(hand, geometry, chunk, refine_config, workers=workers)
             grasps, status, grip = result.grasps, result.status.tolist(), result.grip_residual
             iterations.extend(result.inner_iterations.tolist())
         else:
-            grasps, status, grip = chunk, ["unrefined"] * len(chunk), np.full(len(chunk), np.nan)
+            label = "learned" if refine == "learned" else "unrefined"
+            grasps, status, grip = chunk, [label] * len(chunk), np.full(len(chunk), np.nan)
         lap("refine", t0)
         t0 = time.perf_counter()
         if verify == "mujoco":
@@ -262,7 +278,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
 
             # only grasps the refinement calls ok are replayed: the others (penetrating, in touch
             # with nothing, unsolved) rank below every ok grasp whatever the judge would say
-            check = np.array([s in ("ok", "unrefined") for s in status])
+            check = np.array([s in ("ok", "learned", "unrefined") for s in status])
             passed, shown = [False] * len(grasps), list(status)
             if check.any():
                 verdict = judge(hand, geometry, grasps.subset(np.flatnonzero(check)), workers=workers)

@@ -58,6 +58,18 @@ def test_a_moved_cloud_gives_moved_grasps(box_cloud, rng):
     assert list(a.status) == ["unrefined"] * 4
 
 
+def test_the_learned_refinement_and_its_nlp_warm_start_plan(box_cloud):
+    learned = optigrasp.plan_grasp(box_cloud, num_grasps=3, refine="learned", verify=None, seed=1)
+    coarse = optigrasp.plan_grasp(box_cloud, num_grasps=3, refine="none", verify=None, seed=1)
+    assert list(learned.status) == ["learned"] * 3 and learned.meta["refine"] == "learned"
+    assert np.abs(learned.joints - coarse.joints).max() > 1e-4  # the steps changed the prior's grasps
+    warm = optigrasp.plan_grasp(box_cloud, num_grasps=2, refine="learned+nlp", verify=None, seed=1)
+    assert len(warm) == 2 and set(warm.status) <= {"ok", "penetration", "solver_failed", "no_contact"}
+    assert warm.meta["ipopt_iterations_mean"] > 0
+    with pytest.raises(InvalidConfig, match="learned_steps"):
+        optigrasp.PlanConfig(learned_steps=4)
+
+
 def test_same_seed_same_grasps(box_cloud):
     a = optigrasp.plan_grasp(box_cloud, num_grasps=2, verify=None, seed=5)
     b = optigrasp.plan_grasp(box_cloud, num_grasps=2, verify=None, seed=5)
@@ -130,7 +142,7 @@ def test_bad_arguments_are_refused(box_cloud):
     with pytest.raises(InvalidCheckpoint, match="no shipped cvae checkpoint for hand 'shadow'"):
         optigrasp.plan_grasp(box_cloud, hand="shadow")
     for kw, match in ((dict(num_grasps=0), "num_grasps"), (dict(view="side"), "view"), (dict(prior="magic"), "prior"),
-                      (dict(refine="learned"), "not built yet"), (dict(verify="bullet"), "verify"),
+                      (dict(refine="magic"), "refine"), (dict(verify="bullet"), "verify"),
                       (dict(time_budget_s=-1), "time_budget_s"), (dict(workers=0), "workers")):
         with pytest.raises(InvalidConfig, match=match):
             optigrasp.plan_grasp(box_cloud, **kw)
