@@ -104,15 +104,20 @@ class AblationConfig:
 QUICK = {"n_objects": 3, "per_object": 4, "sampling_attempts": 60}
 
 
-def _input_cloud(name: str, kind: str, config: AblationConfig, index: int):
-    """(points planned on, cloud → mesh transform, completed?) of object ``name`` for input ``kind``."""
+def _input_cloud(name: str, kind: str, config: AblationConfig):
+    """(points planned on, cloud → mesh transform, completed?) of object ``name`` for input ``kind``.
+
+    Seeded by (seed, the object's name): an object's clouds and views do not depend on which
+    other objects the run holds."""
+    import zlib
+
     import trimesh
 
     from optigrasp.geometry import load_mesh
     from optigrasp.objects import object_path
 
     mesh = load_mesh(object_path(name))
-    rng = np.random.default_rng([config.seed, index])
+    rng = np.random.default_rng([config.seed, zlib.crc32(name.encode())])
     if kind == "GT":
         points, _ = trimesh.sample.sample_surface(mesh, 2048, seed=int(rng.integers(2**31)))
         return np.asarray(points, dtype=float), np.eye(4), False
@@ -137,7 +142,7 @@ def _refine_config(hand, completed: bool):
     return RefineConfig.for_hand(hand, fields)
 
 
-def run_unit(hand, name: str, kind: str, config: AblationConfig, index: int) -> dict:
+def run_unit(hand, name: str, kind: str, config: AblationConfig) -> dict:
     """Every row's per-grasp figures for one object and input (a JSON-ready dict)."""
     from optigrasp.evaluation.datagen import sample_grasps
     from optigrasp.evaluation.judge import JudgeConfig, judge
@@ -148,7 +153,7 @@ def run_unit(hand, name: str, kind: str, config: AblationConfig, index: int) -> 
     from optigrasp.prior.sampler import shipped_prior
     from optigrasp.solvers.refine import refine
 
-    points, to_mesh, completed = _input_cloud(name, kind, config, index)
+    points, to_mesh, completed = _input_cloud(name, kind, config)
     geometry = ObjectGeometry.from_cloud(points)
     refine_config = _refine_config(hand, completed)
     refiner = shipped_refiner(hand) if config.refine_checkpoint is None else LearnedRefiner.load(hand, config.refine_checkpoint)
@@ -353,14 +358,14 @@ def run_ablation(config: AblationConfig, out, progress=None, command: str | None
     out = claim_run(out, {"ablation": config.to_dict()})
     (out / "units").mkdir(exist_ok=True)
     units = []
-    todo = [(i, name, kind) for i, name in enumerate(config.objects) for kind in config.inputs]
-    for n, (i, name, kind) in enumerate(todo):
+    todo = [(name, kind) for name in config.objects for kind in config.inputs]
+    for n, (name, kind) in enumerate(todo):
         path = out / "units" / f"{name}__{kind}.json"
         if path.is_file():
             units.append(json.loads(path.read_text()))
             continue
         t_unit = time.perf_counter()
-        unit = run_unit(hand, name, kind, config, i)
+        unit = run_unit(hand, name, kind, config)
         unit["seconds"] = time.perf_counter() - t_unit
         write_json_atomic(path, unit)
         units.append(unit)
