@@ -255,6 +255,26 @@ def test_a_dataset_shard_reads_as_a_grasp_file():
     np.testing.assert_array_equal(g.joints, ds.load_shard(obj, 0).grasps.joints)
 
 
+def test_the_bundled_shadow_dataset_holds_every_taxonomy_within_limits_and_couplings():
+    from optigrasp.hands import load_hand
+
+    hand = load_hand("shadow")
+    ds = GraspDataset(assets.path("datasets", "shadow"))
+    assert tuple(ds.joint_names) == tuple(hand.joint_names)
+    joints, taxonomy = [], []
+    for obj in ds.objects:
+        for k in ds.shard_indices(obj):
+            shard = ds.load_shard(obj, k)
+            joints.append(shard.grasps.joints)
+            taxonomy.append(shard.taxonomy)
+    joints, taxonomy = np.concatenate(joints), np.concatenate(taxonomy)
+    assert len(joints) >= 5000 and len(ds.objects) == 315
+    assert set(taxonomy.tolist()) == set(range(len(hand.taxonomies)))
+    assert np.all(joints >= hand.joint_lower - 1e-9) and np.all(joints <= hand.joint_upper + 1e-9)
+    for c in hand.couplings:
+        np.testing.assert_allclose(joints[:, c.follower], c.ratio * joints[:, c.leader], atol=1e-9)
+
+
 def test_no_grasp_is_repeated_across_shards(reference):
     """Every shard draws its own attempts: "duplicates nothing" across the shards of an object."""
     root, _ = reference
