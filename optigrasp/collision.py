@@ -83,13 +83,29 @@ def signed_distance(shape1, T1, shape2, T2, tolerance: float = 1e-8):
 
     Returns (distance m, point on 1, point on 2, unit normal from 1 to 2). Negative distance is
     penetration depth; exact (to ``tolerance``, m, of GJK and EPA) for convex shapes: use convex
-    pieces, never a mesh BVH. Known fault of coal 3.0.3: its dedicated sphere–cylinder routine
+    pieces, never a mesh BVH. Known faults of coal 3.0.3: its dedicated sphere–cylinder routine
     misreports depth for about 30 % of sphere centres inside the cylinder (−19.6 mm for a true
-    −11.1 mm); it is exact whenever the centre is outside.
+    −11.1 mm; it is exact whenever the centre is outside); and its EPA can fail on a penetrating
+    pair (measured: a Shadow knuckle's cylinder 2.3 mm inside a convex piece), returning
+    −DBL_MAX with witness points near ±1e307. Such a result is computed again with the shapes in
+    the other order (that pair: −2.2779 mm), then at a 100× looser tolerance (−2.2776 mm).
     """
     res = coal.DistanceResult()
-    d = coal.distance(shape1, coal_transform(T1), shape2, coal_transform(T2), _request(tolerance), res)
+    T1, T2 = coal_transform(T1), coal_transform(T2)
+    d = coal.distance(shape1, T1, shape2, T2, _request(tolerance), res)
+    if _epa_failed(d):
+        res = coal.DistanceResult()
+        d = coal.distance(shape2, T2, shape1, T1, _request(tolerance), res)
+        if not _epa_failed(d):
+            return float(d), np.array(res.getNearestPoint2()), np.array(res.getNearestPoint1()), -np.array(res.normal)
+        res = coal.DistanceResult()
+        d = coal.distance(shape1, T1, shape2, T2, _request(100 * tolerance), res)
     return float(d), np.array(res.getNearestPoint1()), np.array(res.getNearestPoint2()), np.array(res.normal)
+
+
+def _epa_failed(d: float) -> bool:
+    """coal's sign of a failed EPA: a distance of ±DBL_MAX (no pair of shapes here is 1 km apart)."""
+    return not abs(d) < 1e3
 
 
 _RESULT = threading.local()  # one reusable DistanceResult per thread, for signed_distance_value
@@ -103,7 +119,8 @@ def signed_distance_value(shape1, T1, shape2, T2, tolerance: float = 1e-8) -> fl
     if res is None:
         res = _RESULT.res = coal.DistanceResult()
     res.clear()  # coal keeps the smallest distance a result has seen
-    return float(coal.distance(shape1, coal_transform(T1), shape2, coal_transform(T2), _request(tolerance), res))
+    d = float(coal.distance(shape1, coal_transform(T1), shape2, coal_transform(T2), _request(tolerance), res))
+    return signed_distance(shape1, T1, shape2, T2, tolerance)[0] if _epa_failed(d) else d
 
 
 def _request(tolerance: float) -> coal.DistanceRequest:

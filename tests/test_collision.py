@@ -5,6 +5,7 @@ from __future__ import annotations
 import coal
 import mujoco
 import numpy as np
+import pytest
 
 from optigrasp.collision import signed_distance
 from optigrasp.mjcf import ROOT_JOINT
@@ -100,3 +101,25 @@ def test_the_value_alone_is_the_signed_distance(rng):
         T[:3, :3] = rotvec_to_matrix(rng.normal(size=3))
         T[:3, 3] = rng.normal(scale=0.03 if k % 2 else 0.005, size=3)
         assert signed_distance_value(a, np.eye(4), b, T) == signed_distance(a, np.eye(4), b, T)[0]
+
+
+
+def test_a_failed_epa_is_computed_again():
+    """A Shadow knuckle's cylinder 2.3 mm inside a convex piece of blob_503, at the pose where
+    coal's EPA returned −DBL_MAX (and witness points near 1e307, which overflowed the
+    refinement's plane selection): the distance comes back finite, the same from either side."""
+    from optigrasp.collision import signed_distance_value
+    from optigrasp.geometry import ConvexPiece
+    from tests.fixtures import DATA
+
+    case = np.load(DATA / "coal_epa_failure.npz")
+    cylinder = coal.Cylinder(float(case["radius"]), 2 * float(case["half_length"]))
+    piece = ConvexPiece.from_points(case["piece"])
+    T = case["pose"]
+    d, p1, p2, n = signed_distance(cylinder, T, piece.shape, np.eye(4))
+    assert -0.0024 < d < -0.0021
+    np.testing.assert_allclose(p2 - p1, d * n, atol=1e-7)
+    assert np.all(np.abs(p1) < 1) and np.all(np.abs(p2) < 1)
+    assert signed_distance_value(cylinder, T, piece.shape, np.eye(4)) == d
+    back, q2, q1, m = signed_distance(piece.shape, np.eye(4), cylinder, T)
+    assert back == pytest.approx(d, abs=1e-6)
