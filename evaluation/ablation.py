@@ -23,7 +23,8 @@ grasps, per object, averaged. Seconds per grasp: the prior's time per grasp plus
 
 Outputs in ``out``: ``units/<object>__<input>.json`` (each unit's per-grasp figures, written
 atomically when it is done: a killed run does only the missing units again; a folder holding
-another configuration is refused), ``ablation.json`` (the rows, with versions, commit, CPU and
+another configuration is refused; an input no method can plan on, such as a flat view of one
+face of a box, is recorded as skipped, with the reason), ``ablation.json`` (the rows, with versions, commit, CPU and
 configuration), ``ablation.md`` (the tables), ``success_vs_seconds.png`` and ``penetration.png``.
 """
 
@@ -153,8 +154,15 @@ def run_unit(hand, name: str, kind: str, config: AblationConfig) -> dict:
     from optigrasp.prior.sampler import shipped_prior
     from optigrasp.solvers.refine import refine
 
+    from optigrasp.errors import InvalidPointCloud
+
     points, to_mesh, completed = _input_cloud(name, kind, config)
-    geometry = ObjectGeometry.from_cloud(points)
+    try:
+        geometry = ObjectGeometry.from_cloud(points)
+    except InvalidPointCloud as e:  # e.g. a view of one face of a box is flat: no method plans on it
+        rows = [{"prior": p, "refine": r, "n": 0, **{key: [] for key in PER_GRASP}, "wrist_pos": [], "joints": []}
+                for p in config.priors for r in config.refinements]
+        return {"object": name, "input": kind, "rows": rows, "skipped": str(e)}
     refine_config = _refine_config(hand, completed)
     refiner = shipped_refiner(hand) if config.refine_checkpoint is None else LearnedRefiner.load(hand, config.refine_checkpoint)
     rows, sets = [], []
@@ -295,6 +303,9 @@ def write_report(out: pathlib.Path, rows: list[dict], config: AblationConfig, in
              f"Commit {info['provenance'].get('commit')}, {info['cpu']}, {info['seconds']:.0f} s. Configuration: `{json.dumps(config.to_dict())[:400]}`",
              "", "Judged on the true mesh: fc (DexGraspBench) and the seed's setting. Penetration in mm (mean; share ≤ 1 mm), "
              "volume in cm³ (2 mm voxels), ε at the squeezed posture, seconds and IPOPT iterations per grasp.", ""]
+    skipped = info.get("skipped") or []
+    if skipped:
+        lines += ["Inputs no method could plan on (counted in no row): " + "; ".join(f"{o} {k} ({why})" for o, k, why in skipped), ""]
     lines += ["## Table I: effect of refinement (GT input)", ""]
     lines += _table([r for r in rows if r["input"] == "GT"], common + [
         ("fc success %", "fc_success", *pct[1:]), ("seed success %", "seed_success", *pct[1:]),
@@ -375,7 +386,8 @@ def run_ablation(config: AblationConfig, out, progress=None, command: str | None
     rows = summarize(units, config)
     prov = provenance()
     info = {"provenance": prov, "cpu": f"{prov['machine']['cpu']}, {prov['machine']['cpus']} cores",
-            "seconds": float(sum(u.get("seconds", 0.0) for u in units)), "command": command}
+            "seconds": float(sum(u.get("seconds", 0.0) for u in units)), "command": command,
+            "skipped": [[u["object"], u["input"], u["skipped"]] for u in units if u.get("skipped")]}
     write_json_atomic(out / "ablation.json", {"rows": [{k: v for k, v in r.items() if k != "penetration_mm_all"} for r in rows],
                                               "config": config.to_dict(), **info})
     write_report(out, rows, config, info)
