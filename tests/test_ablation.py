@@ -60,3 +60,19 @@ def test_bad_ablation_inputs_are_refused(tmp_path, capsys):
         AblationConfig(objects=("a",), refinements=("learned x4",))
     with pytest.raises(InvalidConfig, match="at least one object"):
         AblationConfig(objects=())
+
+
+def test_an_input_nothing_can_plan_on_is_recorded_as_skipped(monkeypatch, allegro):
+    """A depth view of one face of a box is flat: every row of that unit is empty, and the reason kept."""
+    import numpy as np
+
+    from optigrasp.evaluation import ablation
+
+    flat = np.c_[np.random.default_rng(0).uniform(-0.05, 0.05, (500, 2)), np.zeros(500)]
+    monkeypatch.setattr(ablation, "_input_cloud", lambda name, kind, config: (flat, np.eye(4), False))
+    config = AblationConfig(objects=("box_v02",))
+    unit = ablation.run_unit(allegro, "box_v02", "PO", config)
+    assert "planar" in unit["skipped"]
+    assert len(unit["rows"]) == len(PRIORS) * len(REFINEMENTS) and all(r["n"] == 0 for r in unit["rows"])
+    rows = ablation.summarize([unit], config)
+    assert all(r["n_grasps"] == 0 and r["fc_success"] is None for r in rows if r["input"] == "PO")
