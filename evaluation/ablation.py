@@ -341,12 +341,13 @@ def write_report(out: pathlib.Path, rows: list[dict], config: AblationConfig, in
     plt.close(fig)
 
     fig, axes = plt.subplots(1, len(config.inputs), figsize=(5 * len(config.inputs), 4), squeeze=False)
-    bins = np.linspace(0, 10, 41)
+    bins = np.geomspace(0.01, 100, 33)  # depths span 0 to several cm: logarithmic bins, 0 in the first
     for ax, kind in zip(axes[0], config.inputs):
         for r in rows:
             if r["input"] == kind and r["prior"] == config.priors[0] and r["n_grasps"]:
-                ax.hist(np.clip(r["penetration_mm_all"], 0, 10), bins=bins, histtype="step", label=r["refine"])
-        ax.set_xlabel("penetration depth, mm (clipped at 10)")
+                ax.hist(np.clip(r["penetration_mm_all"], 0.01, 100), bins=bins, histtype="step", label=r["refine"])
+        ax.set_xscale("log")
+        ax.set_xlabel("penetration depth, mm (≤ 0.01 in the first bin)")
         ax.set_ylabel("grasps")
         ax.set_title(f"{kind}, prior {config.priors[0]}")
         ax.legend(fontsize=7)
