@@ -139,13 +139,34 @@ def test_bad_clouds_are_refused(cloud, error, match):
 def test_bad_arguments_are_refused(box_cloud):
     with pytest.raises(UnknownHand, match="known hands"):
         optigrasp.plan_grasp(box_cloud, hand="barrett")
-    with pytest.raises(InvalidCheckpoint, match="no shipped cvae checkpoint for hand 'shadow'"):
-        optigrasp.plan_grasp(box_cloud, hand="shadow")
     for kw, match in ((dict(num_grasps=0), "num_grasps"), (dict(view="side"), "view"), (dict(prior="magic"), "prior"),
                       (dict(refine="magic"), "refine"), (dict(verify="bullet"), "verify"),
                       (dict(time_budget_s=-1), "time_budget_s"), (dict(workers=0), "workers")):
         with pytest.raises(InvalidConfig, match=match):
             optigrasp.plan_grasp(box_cloud, **kw)
+
+
+@pytest.mark.parametrize("hand", ["leap", "shadow"])
+def test_every_hand_plans_from_its_shipped_prior(box_cloud, hand):
+    grasps = optigrasp.plan_grasp(box_cloud, hand=hand, num_grasps=2, refine="none", verify=None, seed=0)
+    model = optigrasp.load_hand(hand)
+    assert grasps.hand == hand and grasps.joints.shape == (2, model.n_joints)
+    assert np.all(grasps.joints >= model.joint_lower - 1e-9) and np.all(grasps.joints <= model.joint_upper + 1e-9)
+
+
+def test_a_hand_without_a_shipped_prior_is_refused(box_cloud, monkeypatch, tmp_path):
+    """Every bundled hand ships a prior; one that has none (here: the checkpoints folder hidden) is named."""
+    from optigrasp import assets
+    from optigrasp.prior import sampler
+
+    real = assets.path
+    monkeypatch.setattr(assets, "path", lambda *parts: tmp_path.joinpath(*parts) if parts[:1] == ("checkpoints",) else real(*parts))
+    sampler._shipped.cache_clear()
+    try:
+        with pytest.raises(InvalidCheckpoint, match="no shipped cvae checkpoint for hand 'shadow'; shipped: none"):
+            optigrasp.plan_grasp(box_cloud, hand="shadow")
+    finally:
+        sampler._shipped.cache_clear()
 
 
 def write_pcd(path, points, binary: bool):
