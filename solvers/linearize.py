@@ -119,7 +119,9 @@ class Linearizer:
         """``share``: a linearizer of another problem of the same hand on the same object, whose
         geometry memo (kinematics and surface queries, see :meth:`_at`) this one shares: a
         repair starts where the main solve's exact check left its grasp."""
-        if share is not None and (share.hand is not problem.hand or share.obj is not obj):
+        # the same hand model, loaded once or twice (the refiner's cached problems load their own)
+        same_hand = share is not None and (share.hand is problem.hand or (share.hand.name, str(share.hand.xml_path)) == (problem.hand.name, str(problem.hand.xml_path)))
+        if share is not None and (not same_hand or share.obj is not obj):
             raise InvalidConfig("a linearizer shares its geometry only with one of the same hand and object")
         self.problem, self.obj = problem, obj
         hand = problem.hand
