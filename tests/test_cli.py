@@ -166,7 +166,10 @@ def test_ctrl_c_with_two_workers_is_one_line(tmp_path):
     path = GraspSet.concatenate([g] * 40).save(tmp_path / "many.npz")  # 480 grasps: minutes of judging
     proc = subprocess.Popen([sys.executable, "-m", "optigrasp.cli", "eval", str(path), "--object", str(JUDGE_CASES / "sphere6cm.obj"),
                              "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
-                            env={**os.environ, "MUJOCO_GL": "egl"})
+                            env={**os.environ, "MUJOCO_GL": "egl"},
+                            # a suite started in the background of a shell without job control inherits SIGINT
+                            # ignored, and Python then keeps ignoring it: the command gets the default back
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     children = pathlib.Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
     deadline = time.monotonic() + 90.0
     while len(children.read_text().split()) < 2 and proc.poll() is None and time.monotonic() < deadline:
