@@ -32,7 +32,7 @@ from torch import nn
 from optigrasp.checks import check_count
 from optigrasp.errors import InvalidConfig
 
-__all__ = ["CVAEConfig", "GraspCVAE", "HandPoints", "GraspCodec", "LOSS_NAMES", "cvae_losses", "rot6d_to_matrix"]
+__all__ = ["LossWeights", "CVAEConfig", "GraspCVAE", "HandPoints", "GraspCodec", "LOSS_NAMES", "cvae_losses", "rot6d_to_matrix"]
 
 TRANSLATION_SCALE = 0.1  # m: wrist translations are of this order around the centroid
 CONTACT_M = 0.005  # a contact candidate within this distance of the cloud touches the object
@@ -40,8 +40,38 @@ NEAR_M = 0.01  # cloud points within this distance of the true hand enter the ob
 LOSS_NAMES = ("kl", "hand", "joint", "contact_h2o", "contact_o2h", "penetration")
 
 
+class LossWeights:
+    """Named loss weights of a frozen dataclass config, held as ``((name, weight), ...)`` in the
+    order of the class's ``loss_names`` however given (a sidecar's JSON sorts them), and written
+    as a dict by :meth:`to_dict`."""
+
+    loss_names: tuple = ()  # set by each config class (a plain class attribute, not a field)
+
+    def _check_weights(self) -> None:
+        given = dict(self.weights)
+        unknown = sorted(set(given) - set(self.loss_names))
+        if unknown:
+            raise InvalidConfig(f"unknown loss weights {unknown}; losses: {', '.join(self.loss_names)}")
+        object.__setattr__(self, "weights", tuple((k, float(given[k])) for k in self.loss_names if k in given))
+
+    def weight(self, name: str) -> float:
+        return dict(self.weights).get(name, 0.0)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["weights"] = dict(self.weights)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        d = dict(d)
+        if "weights" in d:
+            d["weights"] = tuple(dict(d["weights"]).items())
+        return cls(**d)
+
+
 @dataclasses.dataclass(frozen=True)
-class CVAEConfig:
+class CVAEConfig(LossWeights):
     """Sizes and loss weights of the CVAE.
 
     Attributes:
@@ -65,6 +95,7 @@ class CVAEConfig:
     weights: tuple[tuple[str, float], ...] = (
         ("kl", 0.1), ("hand", 30.0), ("joint", 0.5), ("contact_h2o", 30.0), ("contact_o2h", 30.0), ("penetration", 1.0),
     )
+    loss_names = LOSS_NAMES
 
     def __post_init__(self):
         if self.encoder not in ("bps", "pointnet"):
@@ -73,25 +104,7 @@ class CVAEConfig:
             check_count(name, getattr(self, name))
         if not self.basis_radius_m > 0:
             raise InvalidConfig("basis_radius_m must be > 0")
-        unknown = sorted({k for k, _ in self.weights} - set(LOSS_NAMES))
-        if unknown:
-            raise InvalidConfig(f"unknown loss weights {unknown}; losses: {', '.join(LOSS_NAMES)}")
-        object.__setattr__(self, "weights", tuple((str(k), float(v)) for k, v in self.weights))
-
-    def weight(self, name: str) -> float:
-        return dict(self.weights).get(name, 0.0)
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["weights"] = dict(self.weights)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "CVAEConfig":
-        d = dict(d)
-        if "weights" in d:
-            d["weights"] = tuple(dict(d["weights"]).items())
-        return cls(**d)
+        self._check_weights()
 
 
 def rot6d_to_matrix(x: torch.Tensor) -> torch.Tensor:

@@ -42,7 +42,7 @@ from optigrasp.contacts import farthest_point_sampling
 from optigrasp.errors import InvalidConfig
 from optigrasp.grasps import GraspSet
 from optigrasp.prior.checkpoint import load_checkpoint, shipped_checkpoint
-from optigrasp.prior.cvae import GraspCodec, HandPoints, _mlp
+from optigrasp.prior.cvae import GraspCodec, HandPoints, LossWeights, _mlp
 from optigrasp.rotations import matrix_to_quat, quat_to_matrix
 
 __all__ = ["RefineNetConfig", "RefineNet", "LearnedRefiner", "refine_losses", "candidate_features", "LOSS_NAMES", "KIND", "MAX_STEPS", "shipped_refiner"]
@@ -54,7 +54,7 @@ MAX_STEPS = 3
 
 
 @dataclasses.dataclass(frozen=True)
-class RefineNetConfig:
+class RefineNetConfig(LossWeights):
     """Sizes and loss weights of the refinement network.
 
     Attributes:
@@ -68,32 +68,14 @@ class RefineNetConfig:
     n_points: int = 1024
     contact_threshold_m: float = 0.02
     weights: tuple[tuple[str, float], ...] = (("contact", 1.0), ("penetration", 10.0), ("distance", 0.3))
+    loss_names = LOSS_NAMES
 
     def __post_init__(self):
         for name in ("width", "n_points"):
             check_count(name, getattr(self, name))
         if not self.contact_threshold_m > 0:
             raise InvalidConfig("contact_threshold_m must be > 0")
-        unknown = sorted({k for k, _ in self.weights} - set(LOSS_NAMES))
-        if unknown:
-            raise InvalidConfig(f"unknown loss weights {unknown}; losses: {', '.join(LOSS_NAMES)}")
-        given = dict(self.weights)  # in the order of LOSS_NAMES, however given (a sidecar's JSON sorts them)
-        object.__setattr__(self, "weights", tuple((k, float(given[k])) for k in LOSS_NAMES if k in given))
-
-    def weight(self, name: str) -> float:
-        return dict(self.weights).get(name, 0.0)
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["weights"] = dict(self.weights)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "RefineNetConfig":
-        d = dict(d)
-        if "weights" in d:
-            d["weights"] = tuple(dict(d["weights"]).items())
-        return cls(**d)
+        self._check_weights()
 
 
 def _nearest(points: torch.Tensor, cloud: torch.Tensor, normals: torch.Tensor):
@@ -230,7 +212,8 @@ class LearnedRefiner:
         wrist_rot = R_c @ R.double().numpy()
         joints = self.hand.clip_joints(joints.double().numpy())
         meta = {**grasps.meta, "refine": f"learned x{steps}", "seconds": time.perf_counter() - t_start,
-                "checkpoint": {k_: self.sidecar.get(k_) for k_ in ("commit", "config", "prior_checkpoint")}}
+                "checkpoint": {"commit": self.sidecar.get("provenance", {}).get("commit"),
+                               **{k_: self.sidecar.get(k_) for k_ in ("config", "prior_checkpoint")}}}
         return GraspSet.from_grasps(self.hand, wrist_pos, matrix_to_quat(wrist_rot), joints,
                                     status=np.full(k, "learned"), meta=meta)
 

@@ -76,7 +76,8 @@ class GraspPrior:
         wrist_pos = t.double().numpy() @ R_c.T + c
         wrist_rot = R_c @ R.double().numpy()
         joints = self.hand.clip_joints(joints.double().numpy())
-        info = {"producer": "cvae", "seed": int(seed), "checkpoint": {k: self.sidecar.get(k) for k in ("dataset_hash", "commit", "config")}}
+        info = {"producer": "cvae", "seed": int(seed), "checkpoint": {"commit": self.sidecar.get("provenance", {}).get("commit"),
+                                                                       **{k: self.sidecar.get(k) for k in ("dataset_hash", "config")}}}
         return GraspSet.from_grasps(self.hand, wrist_pos, matrix_to_quat(wrist_rot), joints, meta={**info, **(meta or {})})
 
 
