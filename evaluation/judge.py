@@ -47,7 +47,7 @@ from optigrasp.rotations import quat_multiply, wxyz_to_xyzw, xyzw_to_wxyz
 from optigrasp.evaluation.metrics import epsilon_q1, object_voxels, penetration_volume
 from optigrasp.evaluation.scene import GraspScene
 
-__all__ = ["JudgeConfig", "JudgeResult", "Judge", "judge", "SETTINGS"]
+__all__ = ["JudgeConfig", "JudgeResult", "Judge", "judge", "verdicts", "SETTINGS"]
 
 log = logging.getLogger(__name__)
 SETTINGS = ("fc", "seed")
@@ -288,8 +288,7 @@ class Judge:
             s.data.mocap_quat[s.mocap_id] = q
             s.data.ctrl[:] = (1 - a) * ctrl1 + a * ctrl2
             mujoco.mj_forward(s.model, s.data)
-            for _ in range(cfg.physics_steps_per_interp):
-                mujoco.mj_step(s.model, s.data)
+            mujoco.mj_step(s.model, s.data, nstep=cfg.physics_steps_per_interp)
 
     def _check_stable(self) -> None:
         d = self.scene.data
@@ -328,15 +327,22 @@ class Judge:
         initial = np.array([0, 0, 0, 1.0, 0, 0, 0])
         worst = (0.0, 0.0)
         self._set_gravity(False)
+        # The protocol replays the approach before every push, from a reset: that motion is the
+        # same every time, so it runs once and its end state (MuJoCo's whole integration state:
+        # positions, velocities, warm start, controls, mocap, applied forces) is restored before
+        # each push, which gives the replay's result bit for bit at a sixth of the approach cost.
+        self._approach(grasps, i)
+        self._squeezed()
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        approached = np.empty(mujoco.mj_stateSize(s.model, spec))
+        mujoco.mj_getState(s.model, s.data, approached, spec)
         for k, direction in enumerate(FORCE_DIRECTIONS):
-            self._approach(grasps, i)
-            if k == 0:
-                self._squeezed()
+            if k:
+                mujoco.mj_setState(s.model, s.data, approached, spec)
             s.data.xfrc_applied[s.object_body, :3] = cfg.force_over_mass * mass * direction
             ok = True
             for _ in range(cfg.hold_chunks):
-                for _ in range(cfg.physics_steps_per_chunk):
-                    mujoco.mj_step(s.model, s.data)
+                mujoco.mj_step(s.model, s.data, nstep=cfg.physics_steps_per_chunk)
                 self._check_stable()
                 dt, da = _delta(initial, s.object_pose())
                 ok = dt < cfg.max_translation_m and da < cfg.max_rotation_deg
@@ -553,25 +559,26 @@ def _worker_run(indices: list[int]) -> list[dict]:
     if "judge" not in state:
         state["judge"] = Judge(state["hand"], state["obj"], state["config"])
     judge_ = state["judge"]
-    return [judge_.judge_one(state["grasps"], i) for i in indices]
+    run = judge_.judge_one if state["metrics"] else judge_.simulate
+    return [run(state["grasps"], i) for i in indices]
 
 
-def judge(hand, obj, grasps: GraspSet, config: JudgeConfig | None = None, workers: int = 1, progress: bool = False) -> JudgeResult:
-    """Judge ``grasps`` of ``hand`` on ``obj`` (an ObjectGeometry; grasps in its frame).
-
-    With ``workers`` > 1 the grasps are spread over processes (fork); every grasp is simulated
-    from a fresh reset, so results do not depend on the number of workers.
-    """
-    config = config or JudgeConfig()
-    _check(hand, grasps, workers)
-    meta = {"provenance": provenance(), "hand": hand.name, "object": obj.name}
+def _rows(hand, obj, grasps: GraspSet, config: JudgeConfig, workers: int, progress: bool, metrics: bool) -> list[dict]:
+    """One row per grasp (``Judge.judge_one``, or ``Judge.simulate`` without ``metrics``), over
+    ``workers`` processes (fork)."""
     k = len(grasps)
     if workers <= 1 or k <= 1:
-        result = Judge(hand, obj, config)(grasps, progress=progress)
-        return dataclasses.replace(result, meta=meta)
+        j = Judge(hand, obj, config)
+        run = j.judge_one if metrics else j.simulate
+        indices = range(k)
+        if progress:
+            from tqdm import tqdm
+
+            indices = tqdm(indices, desc="judging", unit="grasp")
+        return [run(grasps, i) for i in indices]
     chunks = work_chunks(k, workers)
     _WORKER.clear()
-    _WORKER.update(hand=hand, obj=obj, config=config, grasps=grasps)
+    _WORKER.update(hand=hand, obj=obj, config=config, grasps=grasps, metrics=metrics)
     ctx = multiprocessing.get_context("fork")
     rows: list[dict | None] = [None] * k
     bar = None
@@ -590,4 +597,25 @@ def judge(hand, obj, grasps: GraspSet, config: JudgeConfig | None = None, worker
         _WORKER.clear()
         if bar is not None:
             bar.close()
-    return _result(rows, config, meta)
+    return rows
+
+
+def judge(hand, obj, grasps: GraspSet, config: JudgeConfig | None = None, workers: int = 1, progress: bool = False) -> JudgeResult:
+    """Judge ``grasps`` of ``hand`` on ``obj`` (an ObjectGeometry; grasps in its frame).
+
+    With ``workers`` > 1 the grasps are spread over processes (fork); every grasp is simulated
+    from a fresh reset, so results do not depend on the number of workers.
+    """
+    config = config or JudgeConfig()
+    _check(hand, grasps, workers)
+    meta = {"provenance": provenance(), "hand": hand.name, "object": obj.name}
+    return _result(_rows(hand, obj, grasps, config, workers, progress, metrics=True), config, meta)
+
+
+def verdicts(hand, obj, grasps: GraspSet, config: JudgeConfig | None = None, workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(success, failure reason) of each grasp: :func:`judge`'s verdicts without its static
+    metrics (penetration, ε, volumes), which cost about a sixth of a judged grasp's time."""
+    config = config or JudgeConfig()
+    _check(hand, grasps, workers)
+    rows = _rows(hand, obj, grasps, config, workers, False, metrics=False)
+    return np.array([r["success"] for r in rows], dtype=bool), np.array([r["failure"] for r in rows], dtype=str).reshape(len(rows))

@@ -274,15 +274,15 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         lap("refine", t0)
         t0 = time.perf_counter()
         if verify == "mujoco":
-            from optigrasp.evaluation.judge import judge
+            from optigrasp.evaluation.judge import verdicts
 
             # only grasps the refinement calls ok are replayed: the others (penetrating, in touch
             # with nothing, unsolved) rank below every ok grasp whatever the judge would say
             check = np.array([s in ("ok", "learned", "unrefined") for s in status])
             passed, shown = [False] * len(grasps), list(status)
             if check.any():
-                verdict = judge(hand, geometry, grasps.subset(np.flatnonzero(check)), workers=workers)
-                for i, ok, why in zip(np.flatnonzero(check), verdict.success.tolist(), verdict.failure.tolist()):
+                success, failure = verdicts(hand, geometry, grasps.subset(np.flatnonzero(check)), workers=workers)
+                for i, ok, why in zip(np.flatnonzero(check), success.tolist(), failure.tolist()):
                     passed[i], shown[i] = ok, "verified" if ok else f"failed_{why}"
         else:
             passed, shown = [False] * len(grasps), status

@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 
+import mujoco
 import numpy as np
 import pytest
 import trimesh
@@ -15,7 +16,7 @@ from optigrasp import GraspSet
 from tests.fixtures import JUDGE_CASES
 from optigrasp.errors import InvalidConfig, InvalidGrasp
 from optigrasp.evaluation.export import dexgraspbench_records, export_dexgraspbench
-from optigrasp.evaluation.judge import Judge, JudgeConfig, judge
+from optigrasp.evaluation.judge import FORCE_DIRECTIONS, Judge, JudgeConfig, judge, verdicts
 from optigrasp.evaluation.metrics import coverage_rate, diversity, epsilon_q1, penetration_volume
 from optigrasp.geometry import ObjectGeometry
 
@@ -345,16 +346,60 @@ def test_an_object_that_slides_7_cm_fails(sphere_case):
 def test_a_successful_grasp_is_pushed_in_all_six_directions(sphere_case, monkeypatch):
     hand, obj, grasps = sphere_case
     j = Judge(hand, obj)
-    pushes = []
-    original = j._approach
+    forces, approaches = set(), []
+    original_approach, original_check = j._approach, j._check_stable
 
-    def counting(g, i):
-        original(g, i)
-        pushes.append(1)
+    def approach(g, i):
+        original_approach(g, i)
+        approaches.append(1)
 
-    monkeypatch.setattr(j, "_approach", counting)
+    def check():
+        forces.add(tuple(np.sign(j.scene.data.xfrc_applied[j.scene.object_body, :3]).tolist()))
+        original_check()
+
+    monkeypatch.setattr(j, "_approach", approach)
+    monkeypatch.setattr(j, "_check_stable", check)
     assert j(grasps.subset([0])).success[0]
-    assert len(pushes) == 6
+    assert forces - {(0.0, 0.0, 0.0)} == {tuple(d) for d in np.sign(FORCE_DIRECTIONS).tolist()}
+    assert len(approaches) == 1  # the approach's end state is restored before each push
+
+
+def test_restoring_the_approach_equals_replaying_it_before_every_push(sphere_case):
+    """The protocol replays pregrasp → grasp → squeeze before each push; the judge runs it once
+    and restores MuJoCo's integration state: the object's path must be the same to the bit."""
+    hand, obj, grasps = sphere_case
+    j = Judge(hand, obj)
+    s, cfg = j.scene, j.config
+    mass = float(s.model.body_mass[s.object_body])
+    compared = 0
+    for i in range(min(3, len(grasps))):
+        replayed = []
+        j._set_gravity(False)
+        for direction in FORCE_DIRECTIONS:
+            j._approach(grasps, i)
+            s.data.xfrc_applied[s.object_body, :3] = cfg.force_over_mass * mass * direction
+            mujoco.mj_step(s.model, s.data, nstep=cfg.hold_chunks * cfg.physics_steps_per_chunk)
+            s.data.xfrc_applied[:] = 0.0
+            replayed.append(s.object_pose())
+        restored = []
+        monkey = j._check_stable
+
+        def record():
+            monkey()
+            restored.append(s.object_pose())
+
+        j._check_stable = record
+        try:
+            row = j.simulate(grasps, i)
+        finally:
+            j._check_stable = monkey
+        if row["success"]:  # every push ran to its end: its last pose closes each block of chunks
+            ends = restored[1:][cfg.hold_chunks - 1 :: cfg.hold_chunks]
+            assert len(ends) == len(FORCE_DIRECTIONS)
+            for a, b in zip(ends, replayed):
+                np.testing.assert_array_equal(a, b)
+            compared += 1
+    assert compared
 
 
 def test_diversity_and_coverage_against_known_answers(allegro):
@@ -424,3 +469,14 @@ def test_agrees_with_dexgraspbench_on_borderline_grasps_of_single_piece_objects(
     assert flags & mujoco.mjtDisableBit.mjDSBL_MULTICCD and flags & mujoco.mjtDisableBit.mjDSBL_ISLAND
     r = j(grasps)
     assert np.mean(r.success == np.array(entry["success"])) >= 0.95
+
+
+def test_verdicts_are_the_judges_without_its_metrics(sphere_case):
+    hand, obj, grasps = sphere_case
+    full = judge(hand, obj, grasps)
+    success, failure = verdicts(hand, obj, grasps)
+    np.testing.assert_array_equal(success, full.success)
+    np.testing.assert_array_equal(failure, full.failure)
+    success2, failure2 = verdicts(hand, obj, grasps, workers=2)
+    np.testing.assert_array_equal(success2, full.success)
+    np.testing.assert_array_equal(failure2, full.failure)
