@@ -1,7 +1,7 @@
 """Planner benchmark: plan_grasp(cloud) end to end, judged on the true mesh.
 
     python benchmarks/bench_plan.py [--objects validation] [--stride 4] [--num 4] [--rows complete,complete_noverify,single,complete_w2]
-                                    [--seed 0] [--judge-workers 2] [--json OUT.json]
+                                    [--seed 0] [--judge-workers 2] [--refine-set NAME=JSON] [--plan-set NAME=JSON] [--json OUT.json]
 
 For every ``--stride``-th object of ``--objects``: a **complete** cloud (2048 surface samples of
 the mesh, moved to a random rigid frame, seeded per object) and a **single** depth view
@@ -58,6 +58,7 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--judge-workers", type=int, default=2, help="processes for judging on the true mesh (not timed)")
     parser.add_argument("--refine-set", action="append", default=[], metavar="NAME=JSON", help="a RefineConfig field for every row, over PlanConfig's default refine_fields")
+    parser.add_argument("--plan-set", action="append", default=[], metavar="NAME=JSON", help="a PlanConfig field (not refine_fields) for every row")
     parser.add_argument("--json", type=pathlib.Path)
     args = parser.parse_args()
     rows = [r for r in args.rows.split(",") if r]
@@ -81,7 +82,12 @@ def main() -> int:
     for item in args.refine_set:
         name, _, value = item.partition("=")
         fields[name] = json.loads(value)
-    plan_config = PlanConfig(refine_fields=tuple({**dict(PlanConfig().refine_fields), **fields}.items()))  # the defaults, --refine-set over them
+    plan_fields = {}
+    for item in args.plan_set:
+        name, _, value = item.partition("=")
+        plan_fields[name] = json.loads(value)
+    # the defaults, --refine-set and --plan-set over them
+    plan_config = PlanConfig(refine_fields=tuple({**dict(PlanConfig().refine_fields), **fields}.items()), **plan_fields)
     names = resolve_object_names(args.objects)[:: args.stride]
     inputs = {}
     for i, name in enumerate(names):

@@ -75,6 +75,13 @@ class PlanConfig:
             contacts off the true surface (such grasps slip), and a wider clearance adds to it; on
             views of 8 training objects, 37.5 % held on the true mesh at 0.5 mm against 28.1 % at
             3 mm, and all within 1 mm of it (97 % at 3 mm).
+        completion_margin_m: where a completed single view is uncertain — far from every observed
+            point — its surface is moved out along its normals by up to this much (in full at
+            ``completion_margin_reach_m`` from the view's points and beyond, in proportion nearer;
+            the view's own points stay), so the grasp keeps clear of what the view did not see.
+            0 (the default) leaves the completion as it is: see docs/completion.md for the
+            measurement.
+        completion_margin_reach_m: distance from the observed points at which the margin is whole.
         completion_checkpoint: a completion network's checkpoint (``completion="learned"``;
             default: the shipped one).
         learned_steps: steps of the learned refinement (1–3; ``refine="learned"``, ``"learned+nlp"``).
@@ -87,6 +94,8 @@ class PlanConfig:
     duplicate_deg: float = 15.0
     refine_fields: tuple = (("grasp_clearance_m", 0.003),)
     partial_clearance_m: float = 0.0005
+    completion_margin_m: float = 0.0
+    completion_margin_reach_m: float = 0.02
     completion_checkpoint: str | None = None
     learned_steps: int = 2
     refine_checkpoint: str | None = None
@@ -98,6 +107,10 @@ class PlanConfig:
             raise InvalidConfig("duplicate_m and duplicate_deg must be >= 0")
         if not self.partial_clearance_m >= 0:
             raise InvalidConfig("partial_clearance_m must be >= 0")
+        if not 0 <= self.completion_margin_m <= 0.02:
+            raise InvalidConfig(f"completion_margin_m must be in [0, 0.02] m; got {self.completion_margin_m}")
+        if not self.completion_margin_reach_m > 0:
+            raise InvalidConfig("completion_margin_reach_m must be > 0")
         if not (isinstance(self.learned_steps, int) and 1 <= self.learned_steps <= 3):
             raise InvalidConfig(f"learned_steps must be 1, 2 or 3; got {self.learned_steps!r}")
         for name in ("completion_checkpoint", "refine_checkpoint"):
@@ -138,6 +151,16 @@ def _distinct(order: np.ndarray, wrist_pos: np.ndarray, wrist_quat: np.ndarray, 
                 continue
         kept.append(int(i))
     return kept
+
+
+def widen_uncertain(geometry, observed: np.ndarray, margin_m: float, reach_m: float) -> np.ndarray:
+    """The surface points of ``geometry`` (a completed view), each moved out along its normal by
+    ``margin_m`` × min(1, distance to the nearest ``observed`` point / ``reach_m``)."""
+    from scipy.spatial import cKDTree
+
+    pts, normals = geometry.surface_points, geometry.surface_normals
+    share = np.minimum(1.0, cKDTree(observed).query(pts)[0] / reach_m)
+    return pts + (margin_m * share)[:, None] * normals
 
 
 def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto", completion: str = "learned", prior: str = "cvae",
@@ -216,6 +239,9 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     from optigrasp.geometry import ObjectGeometry
 
     geometry = ObjectGeometry.from_cloud(planned_on)
+    if completed and config.completion_margin_m > 0:
+        planned_on = widen_uncertain(geometry, points, config.completion_margin_m, config.completion_margin_reach_m)
+        geometry = ObjectGeometry.from_cloud(planned_on)
     lap("geometry", t0)
     say(f"geometry: {len(geometry.pieces)} convex pieces")
 

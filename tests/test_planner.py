@@ -123,6 +123,34 @@ def test_a_completed_view_is_solid_behind_what_the_camera_sees():
     assert np.mean(cKDTree(view.points).query(hidden)[0] < 0.01) < 0.5  # which the view alone does not reach
 
 
+def test_the_completion_margin_moves_only_what_the_view_did_not_see():
+    """``completion_margin_m``: completed points far from the view move out by the margin, nearer
+    ones by less, the view's own points not at all."""
+    from scipy.spatial import cKDTree
+
+    from optigrasp.geometry import ObjectGeometry
+    from optigrasp.objects import object_path
+    from optigrasp.planner import PlanConfig, widen_uncertain
+    from optigrasp.prior.completion import complete_cloud
+    from optigrasp.views import partial_view
+
+    view = partial_view(trimesh.load(object_path("box_v00"), force="mesh"), seed=1)
+    planned_on = np.concatenate([view.points, complete_cloud(view.points)])
+    geometry = ObjectGeometry.from_cloud(planned_on)
+    widened = widen_uncertain(geometry, view.points, 0.003, 0.02)
+    moved = np.linalg.norm(widened - geometry.surface_points, axis=1)
+    far = cKDTree(view.points).query(geometry.surface_points)[0]
+    assert np.all(moved <= 0.003 + 1e-12) and np.all(moved[far == 0] == 0)
+    np.testing.assert_allclose(moved[far >= 0.02], 0.003)
+    assert (far >= 0.02).sum() > 100
+    # out, not in: the widened geometry is larger and holds the completion where it was uncertain
+    wider = ObjectGeometry.from_cloud(widened)
+    assert wider.pieces_volume > geometry.pieces_volume
+    assert np.mean(wider.contains(geometry.surface_points[far >= 0.02])) > 0.9
+    with pytest.raises(InvalidConfig, match="completion_margin_m"):
+        PlanConfig(completion_margin_m=0.5)
+
+
 @pytest.mark.parametrize("cloud,error,match", [
     (np.zeros((100, 2)), InvalidPointCloud, r"shape \(N, 3\)"),
     (np.full((100, 3), np.nan), InvalidPointCloud, "NaN"),
