@@ -583,7 +583,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--encoder", choices=["bps", "pointnet"], default="bps")
     p.add_argument("--latent", type=_positive_int, default=4)
     p.add_argument("--threads", type=_positive_int, default=2)
-    p.add_argument("--weight", action="append", default=[], metavar="LOSS=W", help="a loss weight (cvae: kl, hand, joint, contact_h2o, contact_o2h, penetration; "
+    p.add_argument("--weight", action="append", default=[], metavar="LOSS=W", help="a loss weight (cvae: kl, hand, joint, contact_h2o, contact_o2h, penetration, sample_penetration, sample_contact; "
                    "refine: contact, penetration, distance); repeatable")
     p.add_argument("--init", help="start from the weights of this CVAE checkpoint (fine-tuning)")
     p.add_argument("--kl-warmup-epochs", type=int, default=5, help="epochs over which the KL weight ramps up (0 when fine-tuning)")

@@ -19,6 +19,20 @@ Losses of the seed (each a mean over the batch; distances in metres):
   their distance to the predicted hand;
 - ``penetration``: depth of the predicted hand points inside the cloud, the inside judged by the
   normal of the nearest cloud point.
+
+Beyond the seed, two terms on grasps decoded from the prior, z ~ N(0, I) — what sampling draws —
+rather than from q(z | ·): the seed's terms see only reconstructions, which lie near the
+(non-penetrating) data, while samples from the prior averaged over the latent's modes sit inside
+the object (measured: docs/prior.md):
+
+- ``sample_penetration``: depth of the sampled grasp's hand points inside the object;
+- ``sample_contact``: distance to the surface of the sampled grasp's contact candidates within
+  ``SAMPLE_CONTACT_M`` of it (DVGG's contact energy with its 2 cm threshold), so that the samples
+  leave the object toward its surface, not away from it.
+
+Both read a signed distance: in training, each object's grid (``optigrasp.prior.data.SDFGrids``,
+inside by the cloud's convex pieces: the nearest normal misjudges points deep inside, where
+the samples are); without one, the nearest cloud point's normal as for ``penetration``.
 """
 
 from __future__ import annotations
@@ -32,12 +46,13 @@ from torch import nn
 from optigrasp.checks import check_count
 from optigrasp.errors import InvalidConfig
 
-__all__ = ["LossWeights", "CVAEConfig", "GraspCVAE", "HandPoints", "GraspCodec", "LOSS_NAMES", "cvae_losses", "rot6d_to_matrix"]
+__all__ = ["LossWeights", "CVAEConfig", "GraspCVAE", "HandPoints", "GraspCodec", "LOSS_NAMES", "cvae_losses", "rot6d_to_matrix", "grid_signed_distance"]
 
 TRANSLATION_SCALE = 0.1  # m: wrist translations are of this order around the centroid
 CONTACT_M = 0.005  # a contact candidate within this distance of the cloud touches the object
 NEAR_M = 0.01  # cloud points within this distance of the true hand enter the object→hand loss
-LOSS_NAMES = ("kl", "hand", "joint", "contact_h2o", "contact_o2h", "penetration")
+SAMPLE_CONTACT_M = 0.02  # contact candidates of a sampled grasp within this distance are pulled onto the cloud
+LOSS_NAMES = ("kl", "hand", "joint", "contact_h2o", "contact_o2h", "penetration", "sample_penetration", "sample_contact")
 
 
 class LossWeights:
@@ -82,7 +97,8 @@ class CVAEConfig(LossWeights):
         n_points: points of the cloud the object encoder sees (farthest point sampling).
         n_basis: basis points of the ``bps`` encoder, in a ball of ``basis_radius_m``.
         basis_radius_m: radius of that ball, m (objects are 5–20 cm across).
-        weights: the loss weights, by name (DVGG: kl 0.1, hand 30, joint 0.5, contacts 30, penetration 1).
+        weights: the loss weights, by name (DVGG: kl 0.1, hand 30, joint 0.5, contacts 30, penetration 1;
+            the terms on prior samples are 0 unless given: a checkpoint made without them keeps its meaning).
     """
 
     encoder: str = "bps"
@@ -197,12 +213,14 @@ class GraspCVAE(nn.Module):
     def decode(self, features: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         return self.decoder(torch.cat([features, z], dim=-1))
 
-    def forward(self, cloud: torch.Tensor, grasp: torch.Tensor, noise: torch.Tensor):
-        """Reconstructed grasp vectors, mu, logvar (training: z = mu + σ · noise)."""
+    def forward(self, cloud: torch.Tensor, grasp: torch.Tensor, noise: torch.Tensor, prior_noise: torch.Tensor | None = None):
+        """Reconstructed grasp vectors, mu, logvar (training: z = mu + σ · noise), and the grasps
+        decoded from ``prior_noise`` (z drawn from the prior; None when not given)."""
         f = self.object_encoder(cloud)
         mu, logvar = self.encode(f, grasp)
         z = mu + torch.exp(0.5 * logvar) * noise
-        return self.decode(f, z), mu, logvar
+        sampled = None if prior_noise is None else self.decode(f, prior_noise)
+        return self.decode(f, z), mu, logvar, sampled
 
 
 MAX_KEY_POINTS = 160  # collision-geom key points kept for the losses (Allegro has 144, LEAP 744)
@@ -242,11 +260,31 @@ class HandPoints(nn.Module):
         return self.kin.points_rot(t, R, joints, self.bodies, self.local)
 
 
+def _inside_depth(hand_points: HandPoints, H: torch.Tensor, nearest: torch.Tensor, cloud: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+    """Depth of each hand point (B, Nh) inside the cloud, by the normal of its nearest cloud point."""
+    p_near = torch.gather(cloud, 1, nearest[..., None].expand(-1, -1, 3))
+    n_near = torch.gather(normals, 1, nearest[..., None].expand(-1, -1, 3))
+    return torch.relu(hand_points.radius - ((H - p_near) * n_near).sum(-1))
+
+
+def grid_signed_distance(values: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Trilinear signed distance (B, N) of ``points`` (B, N, 3) in grids ``values`` (B, R, R, R)
+    spanning ``lo``..``hi`` (B, 3); points beyond a grid read its border (outside the object)."""
+    u = 2.0 * (points - lo[:, None]) / (hi - lo)[:, None] - 1.0  # [-1, 1] across each grid
+    grid = u.flip(-1)[:, :, None, None, :]  # grid_sample's last coordinate indexes the first axis
+    out = torch.nn.functional.grid_sample(values[:, None], grid, mode="bilinear", padding_mode="border", align_corners=True)
+    return out[:, 0, :, 0, 0]
+
+
 def cvae_losses(hand_points: HandPoints, codec: GraspCodec, pred: torch.Tensor, target: torch.Tensor,
-                mu: torch.Tensor, logvar: torch.Tensor, cloud: torch.Tensor, normals: torch.Tensor) -> dict:
+                mu: torch.Tensor, logvar: torch.Tensor, cloud: torch.Tensor, normals: torch.Tensor,
+                sampled: torch.Tensor | None = None, signed_distance=None) -> dict:
     """The named losses (see the module docstring) of predicted grasp vectors against the true ones.
 
     ``cloud``, ``normals``: (B, N, 3) the object's points and outward normals, canonical frame.
+    ``sampled``: (B, size) grasps decoded from the prior for the same clouds; without them the
+    two ``sample_*`` terms are absent. ``signed_distance``: a function of hand points (B, Nh, 3)
+    giving their signed distance to each object (B, Nh), for those terms.
     """
     t_p, R_p, thn_p, th_p = codec.decode(pred)
     t_g, R_g, thn_g, th_g = codec.decode(target)
@@ -267,8 +305,18 @@ def cvae_losses(hand_points: HandPoints, codec: GraspCodec, pred: torch.Tensor, 
     out["contact_h2o"] = (d_h2o_p[:, :nc] * touching).sum() / touching.sum().clamp_min(1.0)
     d_o2h_p = D_p.min(dim=1).values
     out["contact_o2h"] = ((d_o2h_p - d_o2h_g).abs() * near).sum() / near.sum().clamp_min(1.0)
-    p_near = torch.gather(cloud, 1, nearest[..., None].expand(-1, -1, 3))
-    n_near = torch.gather(normals, 1, nearest[..., None].expand(-1, -1, 3))
-    signed = ((H_p - p_near) * n_near).sum(-1) - hand_points.radius
-    out["penetration"] = torch.relu(-signed).mean()
+    out["penetration"] = _inside_depth(hand_points, H_p, nearest, cloud, normals).mean()
+    if sampled is not None:
+        t_s, R_s, _, th_s = codec.decode(sampled)
+        H_s = hand_points(t_s, R_s, th_s)
+        if signed_distance is None:
+            d_s, nearest_s = torch.cdist(H_s, cloud).min(dim=2)
+            out["sample_penetration"] = _inside_depth(hand_points, H_s, nearest_s, cloud, normals).mean()
+        else:
+            sd = signed_distance(H_s)
+            out["sample_penetration"] = torch.relu(hand_points.radius - sd).mean()
+            d_s = sd.abs()
+        d_c = d_s[:, :nc]
+        near_s = (d_c < SAMPLE_CONTACT_M).float()
+        out["sample_contact"] = (d_c * near_s).sum() / near_s.sum().clamp_min(1.0)
     return out

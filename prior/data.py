@@ -27,7 +27,7 @@ from optigrasp.grasps import atomic_write_npz
 from optigrasp.objects import object_path
 from optigrasp.rotations import quat_to_matrix, rotvec_to_matrix
 
-__all__ = ["TrainingSet", "build_training_set", "dataset_hash", "augment", "FLIPS"]
+__all__ = ["TrainingSet", "SDFGrids", "build_training_set", "build_sdf_grids", "dataset_hash", "augment", "FLIPS"]
 
 # The proper rotations that flip the signs of two canonical axes (and the identity).
 FLIPS = np.array([np.diag(d) for d in ([1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1])], dtype=float)
@@ -123,6 +123,58 @@ def build_training_set(dataset_dir, joint_names, n_cloud: int = 2048, seed: int 
         np.array(names), np.stack(clouds).astype(np.float32), np.stack(normals).astype(np.float32),
         np.concatenate(idx), np.concatenate(pos), np.concatenate(rot), np.concatenate(joints),
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class SDFGrids:
+    """A signed distance grid per object of a ``TrainingSet``, canonical frame (negative inside).
+
+    Attributes:
+        objects: (M,) object names, in the training set's order.
+        values: (M, R, R, R) signed distances, m, at the nodes ``lo + (hi - lo) * (i, j, k) / (R - 1)``.
+        lo, hi: (M, 3) corners of each grid.
+    """
+
+    objects: np.ndarray
+    values: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def save(self, path) -> pathlib.Path:
+        return atomic_write_npz(path, {f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+
+    @classmethod
+    def load(cls, path) -> "SDFGrids":
+        with np.load(path, allow_pickle=False) as d:
+            return cls(**{f.name: d[f.name] for f in dataclasses.fields(cls)})
+
+    def subset_objects(self, names) -> "SDFGrids":
+        keep = np.isin(self.objects, list(names))
+        return SDFGrids(self.objects[keep], self.values[keep], self.lo[keep], self.hi[keep])
+
+
+def build_sdf_grids(ts: TrainingSet, resolution: int = 40, margin_m: float = 0.025) -> SDFGrids:
+    """Signed distance grids of the training set's clouds, over their bounds grown by ``margin_m``.
+
+    Inside is the inside of the convex pieces that ``ObjectGeometry.from_cloud`` builds from the
+    cloud (what the planner itself plans against), the magnitude the distance to the nearest
+    cloud point: a robust depth deep inside, where the nearest sample's tangent plane is not.
+    """
+    from scipy.spatial import cKDTree
+
+    from optigrasp.geometry import ObjectGeometry
+
+    values, los, his = [], [], []
+    for cloud in ts.clouds.astype(float):
+        lo, hi = cloud.min(0) - margin_m, cloud.max(0) + margin_m
+        axes = [np.linspace(lo[i], hi[i], resolution) for i in range(3)]
+        nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        distance = cKDTree(cloud).query(nodes)[0]
+        inside = ObjectGeometry.from_cloud(cloud).contains(nodes)
+        values.append(np.where(inside, -distance, distance).reshape((resolution,) * 3))
+        los.append(lo)
+        his.append(hi)
+    return SDFGrids(ts.objects.copy(), np.stack(values).astype(np.float32), np.stack(los), np.stack(his))
 
 
 def augment(rng: np.random.Generator, k: int, max_angle_rad: float = 0.25) -> np.ndarray:

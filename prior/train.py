@@ -29,8 +29,8 @@ from optigrasp.checks import check_count
 from optigrasp.dataset import GraspDataset
 from optigrasp.errors import InvalidConfig
 from optigrasp.prior.checkpoint import TrainingState, claim_run, save_checkpoint
-from optigrasp.prior.cvae import LOSS_NAMES, CVAEConfig, GraspCodec, GraspCVAE, HandPoints, cvae_losses
-from optigrasp.prior.data import TrainingSet, augment, build_training_set, dataset_hash
+from optigrasp.prior.cvae import LOSS_NAMES, CVAEConfig, GraspCodec, GraspCVAE, HandPoints, cvae_losses, grid_signed_distance
+from optigrasp.prior.data import SDFGrids, TrainingSet, augment, build_sdf_grids, build_training_set, dataset_hash
 from optigrasp.prior.sampler import KIND
 from optigrasp.provenance import provenance
 
@@ -79,8 +79,10 @@ class TrainConfig:
             raise InvalidConfig("val_fraction must be in (0, 1)")
 
 
-def batch_tensors(ts: TrainingSet, idx: np.ndarray, codec: GraspCodec, n_points: int, rng: np.random.Generator, augment_rad: float):
-    """(cloud, normals, grasp vectors) of grasps ``idx``: a random point subset, rotated together."""
+def batch_tensors(ts: TrainingSet, idx: np.ndarray, codec: GraspCodec, n_points: int, rng: np.random.Generator, augment_rad: float,
+                  with_frames: bool = False):
+    """(cloud, normals, grasp vectors) of grasps ``idx``: a random point subset, rotated together;
+    ``with_frames`` adds each grasp's object index and the rotation applied (k, 3, 3)."""
     k = len(idx)
     obj = ts.object_index[idx]
     pick = np.argsort(rng.random((k, ts.clouds.shape[1])), axis=1)[:, :n_points]
@@ -93,15 +95,31 @@ def batch_tensors(ts: TrainingSet, idx: np.ndarray, codec: GraspCodec, n_points:
     R = A @ ts.wrist_rot[idx]
     f = lambda a: torch.tensor(np.ascontiguousarray(a), dtype=torch.float32)  # noqa: E731
     grasp = codec.encode(f(t), f(R), f(ts.joints[idx]))
+    if with_frames:
+        return f(cloud), f(normals), grasp, obj, f(A)
     return f(cloud), f(normals), grasp
 
 
+def sdf_lookup(sdf: SDFGrids | None, obj: np.ndarray, A: torch.Tensor):
+    """The signed distance function of a batch (hand points in the rotated frames of ``A``), or None."""
+    if sdf is None:
+        return None
+    values, lo, hi = (torch.from_numpy(np.ascontiguousarray(a[obj])).float() for a in (sdf.values, sdf.lo, sdf.hi))
+    return lambda H: grid_signed_distance(values, lo, hi, H @ A)  # H @ A: the rows of Aᵀ h, back in the canonical frame
+
+
 def total_loss(losses: dict, config: CVAEConfig, kl_scale: float = 1.0) -> torch.Tensor:
-    return sum(config.weight(n) * losses[n] * (kl_scale if n == "kl" else 1.0) for n in LOSS_NAMES)
+    return sum(config.weight(n) * losses[n] * (kl_scale if n == "kl" else 1.0) for n in LOSS_NAMES if n in losses)
 
 
-def evaluate(model, hand_points, codec, ts: TrainingSet, config: CVAEConfig, seed: int, batch: int = 256) -> dict:
-    """Mean losses over ``ts`` (fixed point subsets and noise from ``seed``, no rotation)."""
+def samples_weighted(config: CVAEConfig) -> bool:
+    """Whether training decodes prior samples (only when a ``sample_*`` term has a weight)."""
+    return any(config.weight(n) > 0 for n in LOSS_NAMES if n.startswith("sample_"))
+
+
+def evaluate(model, hand_points, codec, ts: TrainingSet, config: CVAEConfig, seed: int, batch: int = 256, sdf: SDFGrids | None = None) -> dict:
+    """Mean losses over ``ts`` (fixed point subsets and noise from ``seed``, no rotation; the
+    ``sample_*`` terms on ``sdf``'s grids when given)."""
     rng = np.random.default_rng([seed, 7777])
     g = torch.Generator().manual_seed(seed)
     sums = dict.fromkeys(LOSS_NAMES, 0.0)
@@ -109,10 +127,12 @@ def evaluate(model, hand_points, codec, ts: TrainingSet, config: CVAEConfig, see
     with torch.no_grad():
         for s in range(0, len(ts), batch):
             idx = np.arange(s, min(len(ts), s + batch))
-            cloud, normals, grasp = batch_tensors(ts, idx, codec, config.n_points, rng, -1.0)
+            cloud, normals, grasp, obj, A = batch_tensors(ts, idx, codec, config.n_points, rng, -1.0, with_frames=True)
             noise = torch.randn(len(idx), config.latent, generator=g)
-            pred, mu, logvar = model(cloud, grasp, noise)
-            for n, v in cvae_losses(hand_points, codec, pred, grasp, mu, logvar, cloud, normals).items():
+            prior_noise = torch.randn(len(idx), config.latent, generator=g)
+            pred, mu, logvar, sampled = model(cloud, grasp, noise, prior_noise)
+            losses = cvae_losses(hand_points, codec, pred, grasp, mu, logvar, cloud, normals, sampled, sdf_lookup(sdf, obj, A))
+            for n, v in losses.items():
                 sums[n] += float(v) * len(idx)
     model.train()
     out = {n: v / len(ts) for n, v in sums.items()}
@@ -151,6 +171,17 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
         ts = build_training_set(dataset_dir, hand.joint_names, seed=train.seed, fraction=train.fraction)
         ts.save(ts_path)
     train_set, val_set = split_objects(ts, train.val_fraction, train.seed)
+    with_samples = samples_weighted(config)
+    train_sdf = val_sdf = None
+    if with_samples:  # the sample_* terms read each object's signed distance grid, built once per run
+        sdf_path = out / "sdf.npz"
+        if sdf_path.is_file():
+            sdf = SDFGrids.load(sdf_path)
+        else:
+            log.info("building signed distance grids of %d objects", len(ts.objects))
+            sdf = build_sdf_grids(ts)
+            sdf.save(sdf_path)
+        train_sdf, val_sdf = sdf.subset_objects(train_set.objects), sdf.subset_objects(val_set.objects)
     codec = GraspCodec(hand.joint_lower, hand.joint_upper)
     hand_points = HandPoints(hand)
     torch.manual_seed(train.seed)
@@ -180,21 +211,22 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
         for s in bar:
             kl_scale = min(1.0, (epoch + s / steps_per_epoch) / train.kl_warmup_epochs) if train.kl_warmup_epochs else 1.0
             idx = order[s * train.batch_size:(s + 1) * train.batch_size]
-            cloud, normals, grasp = batch_tensors(train_set, idx, codec, config.n_points, rng, train.augment_rad)
+            cloud, normals, grasp, obj, A = batch_tensors(train_set, idx, codec, config.n_points, rng, train.augment_rad, with_frames=True)
             noise = torch.randn(len(idx), config.latent, generator=g)
-            pred, mu, logvar = model(cloud, grasp, noise)
-            losses = cvae_losses(hand_points, codec, pred, grasp, mu, logvar, cloud, normals)
+            prior_noise = torch.randn(len(idx), config.latent, generator=g) if with_samples else None
+            pred, mu, logvar, sampled = model(cloud, grasp, noise, prior_noise)
+            losses = cvae_losses(hand_points, codec, pred, grasp, mu, logvar, cloud, normals, sampled, sdf_lookup(train_sdf, obj, A))
             loss = total_loss(losses, config, kl_scale)
             opt.zero_grad()
             loss.backward()
             opt.step()
             sched.step()
-            for n in LOSS_NAMES:
+            for n in losses:
                 sums[n] += losses[n].item() * len(idx)
             bar.set_postfix(loss=f"{loss.item():.3f}")
-        train_losses = {n: v / len(train_set) for n, v in sums.items()}
-        train_losses["total"] = sum(config.weight(n) * train_losses[n] for n in LOSS_NAMES)
-        val = evaluate(model, hand_points, codec, val_set, config, train.seed)
+        train_losses = {n: v / len(train_set) for n, v in sums.items() if n in losses}
+        train_losses["total"] = sum(config.weight(n) * train_losses.get(n, 0.0) for n in LOSS_NAMES)
+        val = evaluate(model, hand_points, codec, val_set, config, train.seed, sdf=val_sdf)
         seconds = time.perf_counter() - t0
         state.save(epoch + 1)
         line = {"epoch": epoch + 1, "seconds": round(seconds, 2), "train": train_losses, "val": val}
@@ -205,7 +237,7 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
         if progress:
             tqdm.write(msg)
     if val is None:
-        val = evaluate(model, hand_points, codec, val_set, config, train.seed)
+        val = evaluate(model, hand_points, codec, val_set, config, train.seed, sdf=val_sdf)
     sidecar = {
         "kind": KIND, "hand": hand.name, "joint_names": list(hand.joint_names), "latent": config.latent,
         "encoder": config.encoder, "config": config.to_dict(), "train": dataclasses.asdict(train),

@@ -16,8 +16,8 @@ from optigrasp.cloud import principal_frame
 from optigrasp.contacts import farthest_point_sampling
 from optigrasp.errors import InvalidCheckpoint, InvalidConfig, InvalidPointCloud
 from optigrasp.prior.checkpoint import load_checkpoint, save_checkpoint
-from optigrasp.prior.cvae import LOSS_NAMES, CVAEConfig, GraspCodec, GraspCVAE, HandPoints, cvae_losses
-from optigrasp.prior.data import TrainingSet, augment
+from optigrasp.prior.cvae import LOSS_NAMES, CVAEConfig, GraspCodec, GraspCVAE, HandPoints, cvae_losses, grid_signed_distance
+from optigrasp.prior.data import TrainingSet, augment, build_sdf_grids
 from optigrasp.prior.sampler import KIND, GraspPrior
 from optigrasp.prior.train import batch_tensors
 from optigrasp.rotations import quat_to_matrix, random_quat
@@ -116,17 +116,69 @@ def test_a_training_step_on_a_loss_lowers_it(allegro, rng, name):
     noise = torch.randn(len(ts), config.latent, generator=torch.Generator().manual_seed(0))
     opt = torch.optim.SGD(model.parameters(), lr=1e-3)
 
+    prior_noise = torch.randn(len(ts), config.latent, generator=torch.Generator().manual_seed(1))
+
     def loss():
-        pred, mu, logvar = model(cloud, grasp, noise)
-        return cvae_losses(points, codec, pred, grasp, mu, logvar, cloud, normals)[name]
+        pred, mu, logvar, sampled = model(cloud, grasp, noise, prior_noise)
+        return cvae_losses(points, codec, pred, grasp, mu, logvar, cloud, normals, sampled)[name]
 
     before = loss()
-    if name == "penetration" and before.item() == 0:
+    if name in ("penetration", "sample_penetration") and before.item() == 0:
         pytest.skip("no hand point inside the object at these weights")
     opt.zero_grad()
     before.backward()
     opt.step()
     assert loss().item() < before.item()
+
+
+def test_signed_distance_grids_read_a_spheres_distance(allegro, rng):
+    """The grid of the 6 cm sphere's cloud gives |p| - r (3 cm) to within its spacing, negative inside."""
+    ts = tiny_set(allegro, rng, k=2)
+    sdf = build_sdf_grids(ts, resolution=40)
+    assert sdf.values.shape == (1, 40, 40, 40) and np.all(sdf.lo < ts.clouds.min(1)) and np.all(sdf.hi > ts.clouds.max(1))
+    q = rng.uniform(sdf.lo[0] + 0.005, sdf.hi[0] - 0.005, size=(1, 400, 3))
+    f = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
+    got = grid_signed_distance(f(sdf.values), f(sdf.lo), f(sdf.hi), f(q))[0].numpy()
+    centre = ts.clouds[0].mean(0)
+    truth = np.linalg.norm(q[0] - centre, axis=1) - 0.03
+    spacing = float((sdf.hi - sdf.lo).max() / 39)
+    assert np.abs(got - truth).max() < spacing
+    assert np.all(np.sign(got[np.abs(truth) > spacing]) == np.sign(truth[np.abs(truth) > spacing]))
+    far = grid_signed_distance(f(sdf.values), f(sdf.lo), f(sdf.hi), f(np.full((1, 1, 3), 1.0)))
+    assert float(far) > 0  # beyond the grid: its border, outside the object
+
+
+@pytest.mark.parametrize("name", ["sample_penetration", "sample_contact"])
+def test_a_training_step_lowers_the_sample_terms_on_the_grids(allegro, rng, name):
+    """The terms on prior samples, read from the signed distance grids, under rotated batches."""
+    from optigrasp.prior.train import sdf_lookup
+
+    ts = tiny_set(allegro, rng)
+    sdf = build_sdf_grids(ts, resolution=32)
+    codec = GraspCodec(allegro.joint_lower, allegro.joint_upper)
+    points = HandPoints(allegro)
+    torch.manual_seed(1)
+    config = CVAEConfig(width=64, object_features=64, n_points=256, n_basis=128)
+    model = GraspCVAE(config, codec.size)
+    cloud, normals, grasp, obj, A = batch_tensors(ts, np.arange(len(ts)), codec, 256, np.random.default_rng(0), 0.2, with_frames=True)
+    g = torch.Generator().manual_seed(0)
+    noise, prior_noise = torch.randn(len(ts), config.latent, generator=g), torch.randn(len(ts), config.latent, generator=g)
+    opt = torch.optim.SGD(model.parameters(), lr=1e-3)
+
+    def loss():
+        pred, mu, logvar, sampled = model(cloud, grasp, noise, prior_noise)
+        return cvae_losses(points, codec, pred, grasp, mu, logvar, cloud, normals, sampled, sdf_lookup(sdf, obj, A))[name]
+
+    before = loss()
+    assert before.item() > 0
+    opt.zero_grad()
+    before.backward()
+    opt.step()
+    assert loss().item() < before.item()
+    # the lookup undoes each grasp's rotation: the true grasps' contact candidates lie on the sphere
+    t, R, _, th = codec.decode(grasp)
+    touching = sdf_lookup(sdf, obj, A)(points(t, R, th))[:, : points.n_contact].abs().min(dim=1).values
+    assert float(touching.max()) < 0.004
 
 
 def test_augmentation_rotates_cloud_and_grasp_together(allegro, rng):
