@@ -84,6 +84,10 @@ class PlanConfig:
         completion_margin_reach_m: distance from the observed points at which the margin is whole.
         completion_checkpoint: a completion network's checkpoint (``completion="learned"``;
             default: the shipped one).
+        verify_tolerance: share of the judge's limits (5 cm, 15°) that verification allows the
+            object to move under the pushes. 1 (the default): the protocol's own. Verification
+            runs on the cloud's geometry, not the true object: a grasp that holds there with room to
+            spare holds on the true mesh more often (measured in docs/planner.md).
         learned_steps: steps of the learned refinement (1–3; ``refine="learned"``, ``"learned+nlp"``).
         refine_checkpoint: the learned refinement's checkpoint (default: the shipped one).
     """
@@ -97,6 +101,7 @@ class PlanConfig:
     completion_margin_m: float = 0.0
     completion_margin_reach_m: float = 0.02
     completion_checkpoint: str | None = None
+    verify_tolerance: float = 1.0
     learned_steps: int = 2
     refine_checkpoint: str | None = None
 
@@ -109,6 +114,8 @@ class PlanConfig:
             raise InvalidConfig("partial_clearance_m must be >= 0")
         if not 0 <= self.completion_margin_m <= 0.02:
             raise InvalidConfig(f"completion_margin_m must be in [0, 0.02] m; got {self.completion_margin_m}")
+        if not 0 < self.verify_tolerance <= 1:
+            raise InvalidConfig(f"verify_tolerance must be in (0, 1]; got {self.verify_tolerance}")
         if not self.completion_margin_reach_m > 0:
             raise InvalidConfig("completion_margin_reach_m must be > 0")
         if not (isinstance(self.learned_steps, int) and 1 <= self.learned_steps <= 3):
@@ -272,6 +279,12 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         if completed:
             fields["grasp_clearance_m"] = config.partial_clearance_m
         refine_config = RefineConfig.for_hand(hand, fields)
+    if verify == "mujoco":
+        from optigrasp.evaluation.judge import JudgeConfig
+
+        base = JudgeConfig()
+        judge_config = dataclasses.replace(base, max_translation_m=config.verify_tolerance * base.max_translation_m,
+                                           max_rotation_deg=config.verify_tolerance * base.max_rotation_deg)
     chunks, done, verified, all_grasps = [], 0, 0, None
     rows = {"status": [], "grip": [], "passed": [], "refined_ok": []}
     iterations = []
@@ -307,7 +320,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
             check = np.array([s in ("ok", "learned", "unrefined") for s in status])
             passed, shown = [False] * len(grasps), list(status)
             if check.any():
-                success, failure = verdicts(hand, geometry, grasps.subset(np.flatnonzero(check)), workers=workers)
+                success, failure = verdicts(hand, geometry, grasps.subset(np.flatnonzero(check)), judge_config, workers=workers)
                 for i, ok, why in zip(np.flatnonzero(check), success.tolist(), failure.tolist()):
                     passed[i], shown[i] = ok, "verified" if ok else f"failed_{why}"
         else:

@@ -70,6 +70,17 @@ def test_the_learned_refinement_and_its_nlp_warm_start_plan(box_cloud):
         optigrasp.PlanConfig(learned_steps=4)
 
 
+def test_verification_allows_the_share_of_the_judges_limits_asked_for(box_cloud):
+    """``verify_tolerance``: a grasp verified at the protocol's limits fails verification when the
+    object may move only 50 µm (it always moves more under a 1 N push)."""
+    loose = optigrasp.plan_grasp(box_cloud, num_grasps=2, seed=0, config=optigrasp.PlanConfig(candidates=1))
+    assert "verified" in set(loose.status)
+    strict = optigrasp.plan_grasp(box_cloud, num_grasps=2, seed=0, config=optigrasp.PlanConfig(candidates=1, verify_tolerance=0.001))
+    assert "verified" not in set(strict.status) and "failed_dropped" in set(strict.status)
+    with pytest.raises(InvalidConfig, match="verify_tolerance"):
+        optigrasp.PlanConfig(verify_tolerance=0.0)
+
+
 def test_same_seed_same_grasps(box_cloud):
     a = optigrasp.plan_grasp(box_cloud, num_grasps=2, verify=None, seed=5)
     b = optigrasp.plan_grasp(box_cloud, num_grasps=2, verify=None, seed=5)
