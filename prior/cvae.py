@@ -1,7 +1,10 @@
 """DVGG's grasp CVAE: an object encoder, q(z | cloud, grasp) and p(grasp | z, cloud), and its losses.
 
 Grasp vector (in the cloud's canonical frame, :func:`optigrasp.cloud.principal_frame`), of size 9 + n:
-wrist translation / ``TRANSLATION_SCALE``, the continuous 6-D rotation (the first two columns
+the translation of the hand's origin point / ``TRANSLATION_SCALE`` (``CVAEConfig.origin``: the
+wrist itself, or the centre of the contact candidates at the open posture, a point fixed in the
+wrist frame — on Shadow the wrist frame sits 36 cm from the fingers, and a rotation error then
+moves the whole hand by its lever), the continuous 6-D rotation (the first two columns
 of the wrist rotation matrix, Zhou et al. 2019), and the joints mapped to [−1, 1] by their
 limits. Object encoders: ``pointnet`` (a shared per-point MLP and a max over points) or ``bps``
 (a basis point set: the distance from each of a fixed set of points to the cloud, as GrabNet
@@ -46,11 +49,12 @@ from torch import nn
 from optigrasp.checks import check_count
 from optigrasp.errors import InvalidConfig
 
-__all__ = ["LossWeights", "CVAEConfig", "GraspCVAE", "HandPoints", "GraspCodec", "LOSS_NAMES", "cvae_losses", "rot6d_to_matrix", "grid_signed_distance"]
+__all__ = ["LossWeights", "CVAEConfig", "GraspCVAE", "HandPoints", "GraspCodec", "grasp_codec", "ORIGINS", "LOSS_NAMES", "cvae_losses", "rot6d_to_matrix", "grid_signed_distance"]
 
 TRANSLATION_SCALE = 0.1  # m: wrist translations are of this order around the centroid
 CONTACT_M = 0.005  # a contact candidate within this distance of the cloud touches the object
 NEAR_M = 0.01  # cloud points within this distance of the true hand enter the object→hand loss
+ORIGINS = ("wrist", "contacts")  # the point of the hand whose translation the grasp vector holds
 SAMPLE_CONTACT_M = 0.02  # contact candidates of a sampled grasp within this distance are pulled onto the cloud
 LOSS_NAMES = ("kl", "hand", "joint", "contact_h2o", "contact_o2h", "penetration", "sample_penetration", "sample_contact")
 
@@ -97,6 +101,9 @@ class CVAEConfig(LossWeights):
         n_points: points of the cloud the object encoder sees (farthest point sampling).
         n_basis: basis points of the ``bps`` encoder, in a ball of ``basis_radius_m``.
         basis_radius_m: radius of that ball, m (objects are 5–20 cm across).
+        origin: the point whose translation the grasp vector holds: ``wrist`` (the hand's MJCF
+            frame; what checkpoints made before the option hold) or ``contacts`` (the centre
+            of the contact candidates at the open posture, fixed in the wrist frame).
         weights: the loss weights, by name (DVGG: kl 0.1, hand 30, joint 0.5, contacts 30, penetration 1;
             the terms on prior samples are 0 unless given: a checkpoint made without them keeps its meaning).
     """
@@ -108,6 +115,7 @@ class CVAEConfig(LossWeights):
     n_points: int = 512
     n_basis: int = 512
     basis_radius_m: float = 0.15
+    origin: str = "wrist"
     weights: tuple[tuple[str, float], ...] = (
         ("kl", 0.1), ("hand", 30.0), ("joint", 0.5), ("contact_h2o", 30.0), ("contact_o2h", 30.0), ("penetration", 1.0),
     )
@@ -116,6 +124,8 @@ class CVAEConfig(LossWeights):
     def __post_init__(self):
         if self.encoder not in ("bps", "pointnet"):
             raise InvalidConfig(f"encoder must be 'bps' or 'pointnet', not {self.encoder!r}")
+        if self.origin not in ORIGINS:
+            raise InvalidConfig(f"origin must be one of {', '.join(ORIGINS)}, not {self.origin!r}")
         for name in ("latent", "width", "object_features", "n_points", "n_basis"):
             check_count(name, getattr(self, name))
         if not self.basis_radius_m > 0:
@@ -136,22 +146,36 @@ def rot6d_to_matrix(x: torch.Tensor) -> torch.Tensor:
 class GraspCodec:
     """Grasp (wrist position, wrist rotation matrix, joints) ↔ the network's grasp vector."""
 
-    def __init__(self, joint_lower: np.ndarray, joint_upper: np.ndarray):
+    def __init__(self, joint_lower: np.ndarray, joint_upper: np.ndarray, origin=(0.0, 0.0, 0.0)):
         self.lower = torch.tensor(np.asarray(joint_lower), dtype=torch.float32)
         self.upper = torch.tensor(np.asarray(joint_upper), dtype=torch.float32)
+        self.origin = torch.tensor(np.asarray(origin, dtype=float), dtype=torch.float32)  # in the wrist frame
         self.size = 9 + len(joint_lower)
 
     def encode(self, t: torch.Tensor, R: torch.Tensor, joints: torch.Tensor) -> torch.Tensor:
         th = 2 * (joints - self.lower) / (self.upper - self.lower) - 1
-        return torch.cat([t / TRANSLATION_SCALE, R[..., :, 0], R[..., :, 1], th], dim=-1)
+        point = t + R @ self.origin
+        return torch.cat([point / TRANSLATION_SCALE, R[..., :, 0], R[..., :, 1], th], dim=-1)
 
     def decode(self, g: torch.Tensor):
-        """(t, R, normalized joints, joints) of grasp vectors (B, 9 + n)."""
-        t = g[..., :3] * TRANSLATION_SCALE
+        """(t, R, normalized joints, joints) of grasp vectors (B, 9 + n); t: the wrist's position."""
         R = rot6d_to_matrix(g[..., 3:9])
+        t = g[..., :3] * TRANSLATION_SCALE - R @ self.origin
         th_n = g[..., 9:]
         joints = self.lower + (th_n + 1) / 2 * (self.upper - self.lower)
         return t, R, th_n, joints
+
+
+def grasp_codec(hand, origin: str = "wrist") -> GraspCodec:
+    """The codec of ``hand``'s grasp vectors with the translation of ``origin`` (``ORIGINS``)."""
+    if origin not in ORIGINS:
+        raise InvalidConfig(f"origin must be one of {', '.join(ORIGINS)}, not {origin!r}")
+    point = np.zeros(3)
+    if origin == "contacts":
+        cc = hand.contact_candidates
+        poses = hand.body_poses(np.zeros(3), np.array([1.0, 0, 0, 0]), hand.open_posture)
+        point = (np.einsum("kij,kj->ki", poses[cc.body, :3, :3], cc.pos) + poses[cc.body, :3, 3]).mean(0)
+    return GraspCodec(hand.joint_lower, hand.joint_upper, point)
 
 
 def _mlp(sizes: list[int], last_activation: bool = False) -> nn.Sequential:

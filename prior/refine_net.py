@@ -42,7 +42,7 @@ from optigrasp.contacts import farthest_point_sampling
 from optigrasp.errors import InvalidConfig
 from optigrasp.grasps import GraspSet
 from optigrasp.prior.checkpoint import load_checkpoint, shipped_checkpoint
-from optigrasp.prior.cvae import GraspCodec, HandPoints, LossWeights, _mlp
+from optigrasp.prior.cvae import GraspCodec, HandPoints, LossWeights, _mlp, grasp_codec
 from optigrasp.rotations import matrix_to_quat, quat_to_matrix
 
 __all__ = ["RefineNetConfig", "RefineNet", "LearnedRefiner", "refine_losses", "candidate_features", "LOSS_NAMES", "KIND", "MAX_STEPS", "shipped_refiner"]
@@ -143,7 +143,7 @@ class LearnedRefiner:
     def __init__(self, hand, model: RefineNet, sidecar: dict):
         self.hand = hand
         self.model = model.eval()
-        self.codec = GraspCodec(hand.joint_lower, hand.joint_upper)
+        self.codec = grasp_codec(hand, sidecar.get("cvae_origin", "wrist"))  # the vectors of the CVAE it was trained on
         self.hand_points = HandPoints(hand)
         self.sidecar = sidecar
         self.config = model.config

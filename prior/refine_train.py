@@ -31,7 +31,7 @@ from tqdm import tqdm
 from optigrasp.checks import check_count
 from optigrasp.errors import InvalidConfig
 from optigrasp.prior.checkpoint import TrainingState, claim_run, load_checkpoint, save_checkpoint, shipped_checkpoint
-from optigrasp.prior.cvae import CVAEConfig, GraspCodec, GraspCVAE, HandPoints
+from optigrasp.prior.cvae import CVAEConfig, GraspCodec, GraspCVAE, HandPoints, grasp_codec
 from optigrasp.prior.data import TrainingSet, augment, build_training_set, dataset_hash
 from optigrasp.prior.refine_net import KIND, LOSS_NAMES, MAX_STEPS, RefineNet, RefineNetConfig, candidate_features, refine_losses, total_loss
 from optigrasp.prior.sampler import KIND as CVAE_KIND
@@ -158,7 +158,7 @@ def train_refine(hand, dataset_dir, out_dir, config: RefineNetConfig | None = No
         ts = build_training_set(dataset_dir, hand.joint_names, seed=train.seed, fraction=1e-9)  # one grasp per object: only the clouds are used
         ts.save(ts_path)
     train_set, val_set = split_objects(ts, train.val_fraction, train.seed)
-    codec = GraspCodec(hand.joint_lower, hand.joint_upper)
+    codec = grasp_codec(hand, prior.config.origin)  # the prior's grasp vectors, which the network refines
     hand_points = HandPoints(hand)
     torch.manual_seed(train.seed)
     model = RefineNet(config, codec.size, hand_points.n_contact)
@@ -212,6 +212,6 @@ def train_refine(hand, dataset_dir, out_dir, config: RefineNetConfig | None = No
         "train": dataclasses.asdict(train), "prior_checkpoint": str(prior_path), "dataset": str(dataset_dir),
         "dataset_hash": settings["dataset_hash"], "train_objects": int(len(train_set.objects)), "val_objects": int(len(val_set.objects)),
         "normalisation": {"frame": "canonical frame of the cloud (principal_frame)", "features": "signed distance, normal, offset per contact candidate / 0.02 m"},
-        "final_val_losses": val, "command": command, "provenance": started,
+        "cvae_origin": prior.config.origin, "final_val_losses": val, "command": command, "provenance": started,
     }
     return save_checkpoint(out / f"{KIND}_{hand.name}.pt", model.state_dict(), sidecar)

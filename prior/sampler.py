@@ -22,7 +22,7 @@ from optigrasp.contacts import farthest_point_sampling
 from optigrasp.checks import check_count
 from optigrasp.grasps import GraspSet
 from optigrasp.prior.checkpoint import load_checkpoint, shipped_checkpoint
-from optigrasp.prior.cvae import CVAEConfig, GraspCodec, GraspCVAE
+from optigrasp.prior.cvae import CVAEConfig, GraspCodec, GraspCVAE, grasp_codec
 from optigrasp.rotations import matrix_to_quat
 
 __all__ = ["GraspPrior", "KIND", "shipped_prior"]
@@ -36,7 +36,7 @@ class GraspPrior:
     def __init__(self, hand, model: GraspCVAE, sidecar: dict):
         self.hand = hand
         self.model = model.eval()
-        self.codec = GraspCodec(hand.joint_lower, hand.joint_upper)
+        self.codec = grasp_codec(hand, model.config.origin)
         self.sidecar = sidecar
         self.config = model.config
 

@@ -29,7 +29,7 @@ from optigrasp.checks import check_count
 from optigrasp.dataset import GraspDataset
 from optigrasp.errors import InvalidConfig
 from optigrasp.prior.checkpoint import TrainingState, claim_run, save_checkpoint
-from optigrasp.prior.cvae import LOSS_NAMES, CVAEConfig, GraspCodec, GraspCVAE, HandPoints, cvae_losses, grid_signed_distance
+from optigrasp.prior.cvae import LOSS_NAMES, CVAEConfig, GraspCodec, GraspCVAE, HandPoints, cvae_losses, grasp_codec, grid_signed_distance
 from optigrasp.prior.data import SDFGrids, TrainingSet, augment, build_sdf_grids, build_training_set, dataset_hash
 from optigrasp.prior.sampler import KIND
 from optigrasp.provenance import provenance
@@ -182,7 +182,7 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
             sdf = build_sdf_grids(ts)
             sdf.save(sdf_path)
         train_sdf, val_sdf = sdf.subset_objects(train_set.objects), sdf.subset_objects(val_set.objects)
-    codec = GraspCodec(hand.joint_lower, hand.joint_upper)
+    codec = grasp_codec(hand, config.origin)
     hand_points = HandPoints(hand)
     torch.manual_seed(train.seed)
     model = GraspCVAE(config, codec.size)

@@ -181,6 +181,26 @@ def test_a_training_step_lowers_the_sample_terms_on_the_grids(allegro, rng, name
     assert float(touching.max()) < 0.004
 
 
+def test_the_grasp_vector_can_hold_the_contacts_centre_instead_of_the_wrist(allegro, rng):
+    """``origin="contacts"``: the vector's translation is that of the contact candidates' centre
+    (fixed in the wrist frame): the wrist comes back exactly, and on the sphere's wraps the point
+    lies nearer the object than the wrist does."""
+    from optigrasp.prior.cvae import grasp_codec
+
+    ts = tiny_set(allegro, rng, k=8)
+    wrist, contacts = grasp_codec(allegro, "wrist"), grasp_codec(allegro, "contacts")
+    f = lambda a: torch.tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
+    t, R, th = f(ts.wrist_pos), f(ts.wrist_rot), f(ts.joints)
+    g_w, g_c = wrist.encode(t, R, th), contacts.encode(t, R, th)
+    torch.testing.assert_close(g_w[:, 3:], g_c[:, 3:])  # rotation and joints as before
+    back = contacts.decode(g_c)
+    torch.testing.assert_close(back[0], t, atol=1e-6, rtol=0)
+    torch.testing.assert_close(back[1], R, atol=1e-6, rtol=0)
+    assert float(g_c[:, :3].norm(dim=1).mean()) < float(g_w[:, :3].norm(dim=1).mean())
+    with pytest.raises(InvalidConfig, match="origin"):
+        CVAEConfig(origin="palm")
+
+
 def test_augmentation_rotates_cloud_and_grasp_together(allegro, rng):
     """The hand's contact points keep their distances to the cloud under the augmentation."""
     ts = tiny_set(allegro, rng, k=4)
