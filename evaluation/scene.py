@@ -23,6 +23,9 @@ OBJECT_BODY = "object"
 OBJECT_JOINT = "object_free"
 
 
+SCENE_MEMORY_BYTES = 64 * 2**20
+
+
 class GraspScene:
     """A compiled hand–object scene plus the index bookkeeping the judge needs.
 
@@ -44,6 +47,10 @@ class GraspScene:
         for a in spec.actuators:
             a.gainprm[0] = config.actuator_kp
             a.biasprm[1] = -config.actuator_kp
+        # MuJoCo sizes its arena for the model, not for a hand pushed deep into the object: a
+        # LEAP sample 2 cm inside a blob made 353 contacts and overflowed the default (15 MB,
+        # mujoco.FatalError in mj_forward). 64 MiB holds several times that.
+        spec.memory = SCENE_MEMORY_BYTES
         opt = spec.option
         opt.timestep = config.timestep
         opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST

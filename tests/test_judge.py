@@ -13,7 +13,7 @@ import pytest
 import trimesh
 
 from optigrasp import GraspSet
-from tests.fixtures import JUDGE_CASES
+from tests.fixtures import DATA, JUDGE_CASES
 from optigrasp.errors import InvalidConfig, InvalidGrasp
 from optigrasp.evaluation.export import dexgraspbench_records, export_dexgraspbench
 from optigrasp.evaluation.judge import FORCE_DIRECTIONS, Judge, JudgeConfig, judge, verdicts
@@ -480,3 +480,14 @@ def test_verdicts_are_the_judges_without_its_metrics(sphere_case):
     success2, failure2 = verdicts(hand, obj, grasps, workers=2)
     np.testing.assert_array_equal(success2, full.success)
     np.testing.assert_array_equal(failure2, full.failure)
+
+
+def test_a_hand_deep_in_the_object_does_not_overflow_mujocos_arena():
+    """A LEAP prior sample 28 mm inside blob_500 makes ~300 contacts: MuJoCo's default arena
+    overflowed (FatalError in mj_forward); the scene's arena holds it and the grasp is judged."""
+    from optigrasp.hands import load_hand
+    from optigrasp.objects import load_object
+
+    grasps = GraspSet.load(DATA / "leap_arena_overflow.npz")
+    result = judge(load_hand("leap"), load_object("blob_500"), grasps)
+    assert not result.success[0] and result.penetration_depth_mm[0] > 20
