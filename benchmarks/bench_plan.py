@@ -78,16 +78,12 @@ def main() -> int:
     from optigrasp.views import partial_view
 
     hand = load_hand(args.hand)
-    fields = {}
-    for item in args.refine_set:
-        name, _, value = item.partition("=")
-        fields[name] = json.loads(value)
-    plan_fields = {}
-    for item in args.plan_set:
-        name, _, value = item.partition("=")
-        plan_fields[name] = json.loads(value)
+    def fields(items):  # NAME=JSON items as a dict
+        return {name: json.loads(value) for name, _, value in (item.partition("=") for item in items)}
+
     # the defaults, --refine-set and --plan-set over them
-    plan_config = PlanConfig(refine_fields=tuple({**dict(PlanConfig().refine_fields), **fields}.items()), **plan_fields)
+    refine_fields = {**dict(PlanConfig().refine_fields), **fields(args.refine_set)}
+    plan_config = PlanConfig(refine_fields=tuple(refine_fields.items()), **fields(args.plan_set))
     names = resolve_object_names(args.objects)[:: args.stride]
     inputs = {}
     for i, name in enumerate(names):

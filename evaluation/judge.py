@@ -513,18 +513,20 @@ class Judge:
         row["seconds_metrics"] = time.perf_counter() - t1
         return row
 
-    def __call__(self, grasps: GraspSet, indices=None, progress: bool = False) -> JudgeResult:
-        _check(self.hand, grasps)
+    def rows(self, grasps: GraspSet, indices=None, progress: bool = False, metrics: bool = True) -> list[dict]:
+        """One row per grasp of ``indices`` (all by default): :meth:`judge_one`, or
+        :meth:`simulate` alone without ``metrics``."""
         indices = range(len(grasps)) if indices is None else indices
-        rows = []
-        iterator = indices
         if progress:
             from tqdm import tqdm
 
-            iterator = tqdm(indices, desc="judging", unit="grasp")
-        for i in iterator:
-            rows.append(self.judge_one(grasps, i))
-        return _result(rows, self.config)
+            indices = tqdm(indices, desc="judging", unit="grasp")
+        run = self.judge_one if metrics else self.simulate
+        return [run(grasps, i) for i in indices]
+
+    def __call__(self, grasps: GraspSet, indices=None, progress: bool = False) -> JudgeResult:
+        _check(self.hand, grasps)
+        return _result(self.rows(grasps, indices, progress), self.config)
 
 
 def _check(hand, grasps: GraspSet, workers: int = 1) -> None:
@@ -558,9 +560,7 @@ def _worker_run(indices: list[int]) -> list[dict]:
     state = _WORKER
     if "judge" not in state:
         state["judge"] = Judge(state["hand"], state["obj"], state["config"])
-    judge_ = state["judge"]
-    run = judge_.judge_one if state["metrics"] else judge_.simulate
-    return [run(state["grasps"], i) for i in indices]
+    return state["judge"].rows(state["grasps"], indices, metrics=state["metrics"])
 
 
 def _rows(hand, obj, grasps: GraspSet, config: JudgeConfig, workers: int, progress: bool, metrics: bool) -> list[dict]:
@@ -568,14 +568,7 @@ def _rows(hand, obj, grasps: GraspSet, config: JudgeConfig, workers: int, progre
     ``workers`` processes (fork)."""
     k = len(grasps)
     if workers <= 1 or k <= 1:
-        j = Judge(hand, obj, config)
-        run = j.judge_one if metrics else j.simulate
-        indices = range(k)
-        if progress:
-            from tqdm import tqdm
-
-            indices = tqdm(indices, desc="judging", unit="grasp")
-        return [run(grasps, i) for i in indices]
+        return Judge(hand, obj, config).rows(grasps, progress=progress, metrics=metrics)
     chunks = work_chunks(k, workers)
     _WORKER.clear()
     _WORKER.update(hand=hand, obj=obj, config=config, grasps=grasps, metrics=metrics)

@@ -33,8 +33,20 @@ __all__ = ["TrainingSet", "SDFGrids", "build_training_set", "build_sdf_grids", "
 FLIPS = np.array([np.diag(d) for d in ([1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1])], dtype=float)
 
 
+class _ArrayFile:
+    """save / load of a dataclass of arrays as one npz (no pickle, written atomically)."""
+
+    def save(self, path) -> pathlib.Path:
+        return atomic_write_npz(path, {f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+
+    @classmethod
+    def load(cls, path):
+        with np.load(path, allow_pickle=False) as d:
+            return cls(**{f.name: d[f.name] for f in dataclasses.fields(cls)})
+
+
 @dataclasses.dataclass(frozen=True)
-class TrainingSet:
+class TrainingSet(_ArrayFile):
     """Arrays of grasps in their object's canonical frame, and each object's cloud in it.
 
     Attributes:
@@ -54,14 +66,6 @@ class TrainingSet:
 
     def __len__(self) -> int:
         return len(self.object_index)
-
-    def save(self, path) -> pathlib.Path:
-        return atomic_write_npz(path, {f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
-
-    @classmethod
-    def load(cls, path) -> "TrainingSet":
-        with np.load(path, allow_pickle=False) as d:
-            return cls(**{f.name: d[f.name] for f in dataclasses.fields(cls)})
 
     def subset_objects(self, names) -> "TrainingSet":
         """The grasps of the objects ``names`` (same order of objects as here)."""
@@ -126,7 +130,7 @@ def build_training_set(dataset_dir, joint_names, n_cloud: int = 2048, seed: int 
 
 
 @dataclasses.dataclass(frozen=True)
-class SDFGrids:
+class SDFGrids(_ArrayFile):
     """A signed distance grid per object of a ``TrainingSet``, canonical frame (negative inside).
 
     Attributes:
@@ -139,14 +143,6 @@ class SDFGrids:
     values: np.ndarray
     lo: np.ndarray
     hi: np.ndarray
-
-    def save(self, path) -> pathlib.Path:
-        return atomic_write_npz(path, {f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
-
-    @classmethod
-    def load(cls, path) -> "SDFGrids":
-        with np.load(path, allow_pickle=False) as d:
-            return cls(**{f.name: d[f.name] for f in dataclasses.fields(cls)})
 
     def subset_objects(self, names) -> "SDFGrids":
         keep = np.isin(self.objects, list(names))

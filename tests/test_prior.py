@@ -21,7 +21,7 @@ from optigrasp.prior.data import TrainingSet, augment, build_sdf_grids
 from optigrasp.prior.sampler import KIND, GraspPrior
 from optigrasp.prior.train import batch_tensors
 from optigrasp.rotations import quat_to_matrix, random_quat
-from tests.fixtures import JUDGE_CASES
+from tests.fixtures import JUDGE_CASES, loss_before_and_after_a_step
 
 
 def blob_cloud(n=1500, seed=0):
@@ -122,13 +122,10 @@ def test_a_training_step_on_a_loss_lowers_it(allegro, rng, name):
         pred, mu, logvar, sampled = model(cloud, grasp, noise, prior_noise)
         return cvae_losses(points, codec, pred, grasp, mu, logvar, cloud, normals, sampled)[name]
 
-    before = loss()
-    if name in ("penetration", "sample_penetration") and before.item() == 0:
+    before, after = loss_before_and_after_a_step(loss, opt)
+    if name in ("penetration", "sample_penetration") and before == 0:
         pytest.skip("no hand point inside the object at these weights")
-    opt.zero_grad()
-    before.backward()
-    opt.step()
-    assert loss().item() < before.item()
+    assert after < before
 
 
 def test_signed_distance_grids_read_a_spheres_distance(allegro, rng):
@@ -169,12 +166,9 @@ def test_a_training_step_lowers_the_sample_terms_on_the_grids(allegro, rng, name
         pred, mu, logvar, sampled = model(cloud, grasp, noise, prior_noise)
         return cvae_losses(points, codec, pred, grasp, mu, logvar, cloud, normals, sampled, sdf_lookup(sdf, obj, A))[name]
 
-    before = loss()
-    assert before.item() > 0
-    opt.zero_grad()
-    before.backward()
-    opt.step()
-    assert loss().item() < before.item()
+    before, after = loss_before_and_after_a_step(loss, opt)
+    assert before > 0
+    assert after < before
     # the lookup undoes each grasp's rotation: the true grasps' contact candidates lie on the sphere
     t, R, _, th = codec.decode(grasp)
     touching = sdf_lookup(sdf, obj, A)(points(t, R, th))[:, : points.n_contact].abs().min(dim=1).values

@@ -19,7 +19,7 @@ from optigrasp.prior.cvae import GraspCodec, HandPoints
 from optigrasp.prior.refine_net import (KIND, LOSS_NAMES, LearnedRefiner, RefineNet, RefineNetConfig, candidate_features,
                                         refine_losses, total_loss)
 from optigrasp.rotations import quat_to_matrix
-from tests.fixtures import JUDGE_CASES
+from tests.fixtures import JUDGE_CASES, loss_before_and_after_a_step
 
 CONFIG = RefineNetConfig(width=64, n_points=256)
 
@@ -62,12 +62,9 @@ def test_a_training_step_on_a_loss_lowers_it(allegro, name):
     def loss():
         return refine_losses(points, codec, g_in, net(g_in, features), cloud, normals, CONFIG)[name]
 
-    before = loss()
-    assert before.item() > 0
-    opt.zero_grad()
-    before.backward()
-    opt.step()
-    assert loss().item() < before.item()
+    before, after = loss_before_and_after_a_step(loss, opt)
+    assert before > 0
+    assert after < before
 
 
 def test_an_untrained_step_returns_its_input(allegro):
