@@ -63,7 +63,11 @@ class JudgeConfig:
     N·m/rad; ``object_mass_kg``; ``gravity`` m/s² (seed setting only).
     Motion: ``interp_steps`` waypoints per stage, ``physics_steps_per_interp`` steps each.
     fc test: ``force_over_mass`` N/kg; ``hold_chunks`` × ``physics_steps_per_chunk`` steps;
-    ``max_translation_m``; ``max_rotation_deg``.
+    ``max_translation_m``; ``max_rotation_deg``. ``settle_m`` (0: off, the protocol): a push also
+    ends, as held, once the object has moved less than ``settle_m`` and turned less than
+    ``settle_deg`` during each of ``settle_chunks`` chunks in a row — a shortcut for a planner's
+    own verification (:func:`verdicts` with it on is not the protocol's verdict; its agreement
+    with the protocol is measured in docs/judge.md).
     seed test: ``seed_settle_steps``; ``seed_shake_amplitude_m`` and ``seed_shake_hz`` of a
     one-period sinusoid per axis; ``seed_max_translation_m``; ``seed_max_rotation_deg``.
     Checks and metrics: ``max_initial_penetration_m``; ``contact_distance_m``;
@@ -88,6 +92,9 @@ class JudgeConfig:
     physics_steps_per_chunk: int = 50
     max_translation_m: float = 0.05
     max_rotation_deg: float = 15.0
+    settle_m: float = 0.0
+    settle_deg: float = 0.0
+    settle_chunks: int = 2
     seed_settle_steps: int = 125
     seed_shake_amplitude_m: float = 0.02
     seed_shake_hz: float = 2.0
@@ -106,7 +113,9 @@ class JudgeConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise InvalidConfig(f"{name} must be > 0; got {getattr(self, name)}")
-        for name in ("interp_steps", "physics_steps_per_interp", "hold_chunks", "physics_steps_per_chunk", "q1_cone_edges"):
+        if not (self.settle_m >= 0 and self.settle_deg >= 0):
+            raise InvalidConfig(f"settle_m and settle_deg must be >= 0; got {self.settle_m}, {self.settle_deg}")
+        for name in ("interp_steps", "physics_steps_per_interp", "hold_chunks", "physics_steps_per_chunk", "q1_cone_edges", "settle_chunks"):
             if int(getattr(self, name)) < 1:
                 raise InvalidConfig(f"{name} must be >= 1")
         if not self.voxel_pitches_m or min(self.voxel_pitches_m) <= 0:
@@ -340,14 +349,21 @@ class Judge:
             if k:
                 mujoco.mj_setState(s.model, s.data, approached, spec)
             s.data.xfrc_applied[s.object_body, :3] = cfg.force_over_mass * mass * direction
-            ok = True
+            ok, quiet, before = True, 0, initial
             for _ in range(cfg.hold_chunks):
                 mujoco.mj_step(s.model, s.data, nstep=cfg.physics_steps_per_chunk)
                 self._check_stable()
-                dt, da = _delta(initial, s.object_pose())
+                pose = s.object_pose()
+                dt, da = _delta(initial, pose)
                 ok = dt < cfg.max_translation_m and da < cfg.max_rotation_deg
                 if not ok:
                     break
+                if cfg.settle_m > 0:
+                    mt, ma = _delta(before, pose)
+                    quiet = quiet + 1 if mt < cfg.settle_m and ma < cfg.settle_deg else 0
+                    if quiet >= cfg.settle_chunks:
+                        break
+                    before = pose
             worst = (max(worst[0], dt), max(worst[1], da))
             s.data.xfrc_applied[s.object_body] = 0.0
             if not ok:

@@ -88,6 +88,11 @@ class PlanConfig:
             object to move under the pushes. 1 (the default): the protocol's own. Verification
             runs on the cloud's geometry, not the true object: a grasp that holds there with room to
             spare holds on the true mesh more often (measured in docs/planner.md).
+        verify_settle_m, verify_settle_deg: verification ends a push, as held, once the object has
+            moved less than this during each of two physics chunks in a row (0.2 s each;
+            ``JudgeConfig.settle_m``; 0 pushes for the protocol's full 2 s). On 174 refined grasps of
+            22 validation objects the verdicts at 0.5 mm / 0.5° were the protocol's in every case
+            (also at 0.2 mm and 1 mm), in 48 % of its time (docs/judge.md).
         learned_steps: steps of the learned refinement (1–3; ``refine="learned"``, ``"learned+nlp"``).
         refine_checkpoint: the learned refinement's checkpoint (default: the shipped one).
     """
@@ -102,6 +107,8 @@ class PlanConfig:
     completion_margin_reach_m: float = 0.02
     completion_checkpoint: str | None = None
     verify_tolerance: float = 1.0
+    verify_settle_m: float = 0.0005
+    verify_settle_deg: float = 0.5
     learned_steps: int = 2
     refine_checkpoint: str | None = None
 
@@ -116,6 +123,8 @@ class PlanConfig:
             raise InvalidConfig(f"completion_margin_m must be in [0, 0.02] m; got {self.completion_margin_m}")
         if not 0 < self.verify_tolerance <= 1:
             raise InvalidConfig(f"verify_tolerance must be in (0, 1]; got {self.verify_tolerance}")
+        if not (self.verify_settle_m >= 0 and self.verify_settle_deg >= 0):
+            raise InvalidConfig("verify_settle_m and verify_settle_deg must be >= 0")
         if not self.completion_margin_reach_m > 0:
             raise InvalidConfig("completion_margin_reach_m must be > 0")
         if not (isinstance(self.learned_steps, int) and 1 <= self.learned_steps <= 3):
@@ -284,7 +293,8 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
 
         base = JudgeConfig()
         judge_config = dataclasses.replace(base, max_translation_m=config.verify_tolerance * base.max_translation_m,
-                                           max_rotation_deg=config.verify_tolerance * base.max_rotation_deg)
+                                           max_rotation_deg=config.verify_tolerance * base.max_rotation_deg,
+                                           settle_m=config.verify_settle_m, settle_deg=config.verify_settle_deg)
     chunks, done, verified, all_grasps = [], 0, 0, None
     rows = {"status": [], "grip": [], "passed": [], "refined_ok": []}
     iterations = []

@@ -491,3 +491,24 @@ def test_a_hand_deep_in_the_object_does_not_overflow_mujocos_arena():
     grasps = GraspSet.load(DATA / "leap_arena_overflow.npz")
     result = judge(load_hand("leap"), load_object("blob_500"), grasps)
     assert not result.success[0] and result.penetration_depth_mm[0] > 20
+
+
+def test_settled_pushes_end_early_with_the_protocols_verdicts(sphere_case):
+    """With ``settle_m`` on, a push that has come to rest ends early: fewer physics chunks, the
+    same verdicts on the reference grasps (DexGraspBench's), and off it is the protocol's."""
+    hand, obj, grasps = sphere_case
+    reference = json.loads((CASES / "dexgraspbench_reference.json").read_text())["allegro_sphere"]["dexgraspbench_success"]
+
+    def run(config):
+        j = Judge(hand, obj, config)
+        chunks, original = [], j._check_stable
+        j._check_stable = lambda: (chunks.append(1), original())
+        success = [j.simulate(grasps, i)["success"] for i in range(len(grasps))]
+        return success, len(chunks)
+
+    protocol, protocol_chunks = run(JudgeConfig())
+    settled, settled_chunks = run(JudgeConfig(settle_m=5e-4, settle_deg=0.5))
+    assert protocol == settled == reference
+    assert any(reference) and settled_chunks < 0.6 * protocol_chunks
+    with pytest.raises(InvalidConfig, match="settle"):
+        JudgeConfig(settle_m=-1.0)

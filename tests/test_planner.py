@@ -79,6 +79,11 @@ def test_verification_allows_the_share_of_the_judges_limits_asked_for(box_cloud)
     assert "verified" not in set(strict.status) and "failed_dropped" in set(strict.status)
     with pytest.raises(InvalidConfig, match="verify_tolerance"):
         optigrasp.PlanConfig(verify_tolerance=0.0)
+    # the protocol's full pushes (settling off) give the same verdicts as the default shortcut
+    full = optigrasp.plan_grasp(box_cloud, num_grasps=2, seed=0, config=optigrasp.PlanConfig(candidates=1, verify_settle_m=0.0))
+    assert full.status.tolist() == loose.status.tolist()
+    with pytest.raises(InvalidConfig, match="verify_settle"):
+        optigrasp.PlanConfig(verify_settle_m=-1.0)
 
 
 def test_same_seed_same_grasps(box_cloud):
