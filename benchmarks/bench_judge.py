@@ -9,6 +9,9 @@ Its ``calibration/`` folder holds 240 harder Allegro grasps on 8 validation obje
 refined, and refined then nudged) with DexGraspBench's verdicts (its README says how they were
 made): agreement overall, by kind and per object, the confusion, and each disagreement split
 into *near the threshold* (the judge that failed the grasp saw < 20° and < 65 mm) and *gross*.
+On the calibration grasps also the planner's settled verification (``--settle MM,DEG``, the
+default ``PlanConfig.verify_settle_m`` / ``_deg``): its verdicts against the protocol's and the
+seconds of both (``verdicts``, one core).
 """
 
 import os
@@ -29,6 +32,7 @@ def main() -> int:
     parser.add_argument("--cases", type=pathlib.Path, default=pathlib.Path(__file__).resolve().parents[1] / "tests" / "data" / "judge-cases")
     parser.add_argument("--no-calibration", action="store_true", help="skip the 240 calibration grasps")
     parser.add_argument("--workers", type=int, default=1, help="processes for the calibration grasps")
+    parser.add_argument("--settle", default=None, help="MM,DEG of the settled verification compared on the calibration grasps (default: PlanConfig's)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
@@ -59,7 +63,10 @@ def main() -> int:
                 row["agreement_with_dexgraspbench"] = float(np.mean(r.success == want))
                 row["dexgraspbench_rate"] = reference[case]["rate"]
             rows[f"{case}/{setting}"] = row
-    calibration = None if args.no_calibration else calibration_agreement(args.cases / "calibration", hand, args.workers)
+    from optigrasp import PlanConfig
+
+    settle = (1e-3 * float(args.settle.split(",")[0]), float(args.settle.split(",")[1])) if args.settle else (PlanConfig().verify_settle_m, PlanConfig().verify_settle_deg)
+    calibration = None if args.no_calibration else calibration_agreement(args.cases / "calibration", hand, args.workers, settle)
     if args.json:
         print(json.dumps({"cases": rows, "calibration": calibration, "provenance": provenance()}))
         return 0
@@ -77,17 +84,23 @@ def main() -> int:
               f"disagreements near the threshold {c['near_threshold']}, gross {c['gross']}")
         print("  by kind: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in c["by_kind"].items()))
         print("  per object: " + ", ".join(f"{k} {100 * v:.0f} %" for k, v in c["per_object"].items()))
+        st = c["settled"]
+        print(f"  settled verification ({1e3 * st['settle_m']:.1f} mm, {st['settle_deg']:.1f} deg): the protocol's verdict on {100 * st['agreement_with_protocol']:.1f} % "
+              f"(held there only {st['settled_only']}, the other way {st['protocol_only']}), {st['seconds']:.1f} s against the protocol's {st['protocol_seconds']:.1f} s")
     print(f"commit {provenance()['commit']}")
     return 0
 
 
-def calibration_agreement(folder: pathlib.Path, hand, workers: int) -> dict:
+def calibration_agreement(folder: pathlib.Path, hand, workers: int, settle: tuple[float, float]) -> dict:
     from optigrasp import GraspSet
-    from optigrasp.evaluation.judge import judge
+    from optigrasp.evaluation.judge import JudgeConfig, judge
+    from optigrasp.evaluation.judge import verdicts as replay
     from optigrasp.objects import load_object
 
     verdicts = json.loads((folder / "verdicts.json").read_text())
     agree, kinds, near, gross, dgb_only, project_only, per_object, n = [], [], 0, 0, 0, 0, {}, 0
+    protocol, settled, seconds = [], [], {"protocol": 0.0, "settled": 0.0}
+    settled_config = JudgeConfig(settle_m=settle[0], settle_deg=settle[1])
     for name, entry in verdicts["objects"].items():
         grasps = GraspSet.load(folder / entry["grasps"])
         r = judge(hand, load_object(name), grasps, workers=workers)
@@ -96,6 +109,11 @@ def calibration_agreement(folder: pathlib.Path, hand, workers: int) -> dict:
         agree.extend(same.tolist())
         kinds.extend(entry["kind"])
         per_object[name] = float(same.mean())
+        obj = load_object(name)
+        for key, config, out in (("protocol", JudgeConfig(), protocol), ("settled", settled_config, settled)):
+            t = time.perf_counter()
+            out.extend(replay(hand, obj, grasps, config)[0].tolist())
+            seconds[key] += time.perf_counter() - t
         for i in np.flatnonzero(~same):
             if want[i]:
                 dgb_only += 1
@@ -113,7 +131,11 @@ def calibration_agreement(folder: pathlib.Path, hand, workers: int) -> dict:
         "grasps": n, "agreement": float(agree.mean()),
         "by_kind": {k: float(agree[kinds == k].mean()) for k in ("coarse", "refined", "perturbed")},
         "per_object": per_object, "dgb_success_project_fail": dgb_only, "dgb_fail_project_success": project_only,
-        "near_threshold": near, "gross": gross, "dexgraspbench": {k: verdicts.get(k) for k in ("dexgraspbench_commit", "mujoco", "setting")},
+        "near_threshold": near, "gross": gross,
+        "settled": {"settle_m": settle[0], "settle_deg": settle[1], "agreement_with_protocol": float(np.mean(np.array(protocol) == np.array(settled))),
+                    "settled_only": int(np.sum(np.array(settled) & ~np.array(protocol))), "protocol_only": int(np.sum(np.array(protocol) & ~np.array(settled))),
+                    "seconds": seconds["settled"], "protocol_seconds": seconds["protocol"]},
+        "dexgraspbench": {k: verdicts.get(k) for k in ("dexgraspbench_commit", "mujoco", "setting")},
     }
 
 
