@@ -2,7 +2,7 @@
 
     python benchmarks/bench_prior.py [--hand allegro] [--checkpoint PATH] [--objects validation] [--per-object 8]
                                      [--baseline-objects 10] [--baseline-attempts 150] [--coverage-objects 20]
-                                     [--judge-workers 2] [--seed 0] [--json OUT.json]
+                                     [--judge-workers 2] [--seed 0] [--temperature 1] [--json OUT.json]
 
 For every object of ``--objects`` (a set name or comma-separated names): 2048 surface samples of
 its mesh, moved to a random rigid frame (seeded per object), are the cloud; the prior samples
@@ -85,6 +85,7 @@ def main() -> int:
     parser.add_argument("--coverage-objects", type=int, default=20)
     parser.add_argument("--judge-workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--temperature", type=float, default=1.0, help="the prior's latents drawn from N(0, T² I)")
     parser.add_argument("--json", type=pathlib.Path, help="write the figures here")
     args = parser.parse_args()
 
@@ -119,10 +120,10 @@ def main() -> int:
         M = random_rigid(rng)
         cloud = points @ M[:3, :3].T + M[:3, 3]
         t0 = time.perf_counter()
-        in_frame = prior.sample(cloud, args.per_object, seed=args.seed)
+        in_frame = prior.sample(cloud, args.per_object, seed=args.seed, temperature=args.temperature)
         sample_s = time.perf_counter() - t0
         raw = in_frame.transformed(np.linalg.inv(M))
-        same = prior.sample(points, args.per_object, seed=args.seed)
+        same = prior.sample(points, args.per_object, seed=args.seed, temperature=args.temperature)
         max_frame_diff = max(max_frame_diff, float(np.abs(same.wrist_pos - raw.wrist_pos).max()), float(np.abs(same.joints - raw.joints).max()))
         obj = load_object(name)
 
@@ -171,7 +172,7 @@ def main() -> int:
             continue
         mesh = trimesh.load(object_path(name), force="mesh")
         points, _ = trimesh.sample.sample_surface(mesh, 2048, seed=i)
-        coverage.append(coverage_rate(prior.sample(points, 64, seed=args.seed).wrist_pos, positives, 0.02))
+        coverage.append(coverage_rate(prior.sample(points, 64, seed=args.seed, temperature=args.temperature).wrist_pos, positives, 0.02))
     summary = summarize(rows)
     print()
     print(f"{'row':14s} {'grasps':>6s} {'success':>8s} {'pen≤1mm':>8s} {'self≤1mm':>8s} {'sample s/g':>10s} {'nlp med s':>9s} {'ipopt':>6s} {'s/grasp':>8s} {'s/success':>9s} {'joint std':>9s}")

@@ -20,6 +20,7 @@ import torch
 from optigrasp.cloud import PointCloud, principal_frame
 from optigrasp.contacts import farthest_point_sampling
 from optigrasp.checks import check_count
+from optigrasp.errors import InvalidConfig
 from optigrasp.grasps import GraspSet
 from optigrasp.prior.checkpoint import load_checkpoint, shipped_checkpoint
 from optigrasp.prior.cvae import CVAEConfig, GraspCodec, GraspCVAE, grasp_codec
@@ -62,13 +63,16 @@ class GraspPrior:
         return local[farthest_point_sampling(local, self.config.n_points)], T
 
     @torch.no_grad()
-    def sample(self, cloud, num_grasps: int, seed: int = 0, meta: dict | None = None) -> GraspSet:
-        """``num_grasps`` grasps for ``cloud`` (N, 3) in its frame, from latents drawn with ``seed``."""
+    def sample(self, cloud, num_grasps: int, seed: int = 0, meta: dict | None = None, temperature: float = 1.0) -> GraspSet:
+        """``num_grasps`` grasps for ``cloud`` (N, 3) in its frame, from latents drawn with ``seed``
+        from N(0, ``temperature``² I) (below 1: nearer the decoder's mean grasps, less spread)."""
         check_count("num_grasps", num_grasps)
+        if not (isinstance(temperature, (int, float)) and 0 < temperature <= 10):
+            raise InvalidConfig(f"temperature must be a number in (0, 10]; got {temperature!r}")
         points = PointCloud(cloud).points
         local, T = self.canonical_cloud(points)
         g = torch.Generator().manual_seed(int(seed))
-        z = torch.randn(int(num_grasps), self.config.latent, generator=g)
+        z = float(temperature) * torch.randn(int(num_grasps), self.config.latent, generator=g)
         x = torch.tensor(local, dtype=torch.float32)[None]
         features = self.model.object_encoder(x).expand(int(num_grasps), -1)
         t, R, _, joints = self.codec.decode(self.model.decode(features, z))
@@ -76,7 +80,7 @@ class GraspPrior:
         wrist_pos = t.double().numpy() @ R_c.T + c
         wrist_rot = R_c @ R.double().numpy()
         joints = self.hand.clip_joints(joints.double().numpy())
-        info = {"producer": "cvae", "seed": int(seed), "checkpoint": {"commit": self.sidecar.get("provenance", {}).get("commit"),
+        info = {"producer": "cvae", "seed": int(seed), "temperature": float(temperature), "checkpoint": {"commit": self.sidecar.get("provenance", {}).get("commit"),
                                                                        **{k: self.sidecar.get(k) for k in ("dataset_hash", "config")}}}
         return GraspSet.from_grasps(self.hand, wrist_pos, matrix_to_quat(wrist_rot), joints, meta={**info, **(meta or {})})
 

@@ -226,6 +226,21 @@ def test_sampling_is_deterministic_for_a_seed(tiny_prior):
     np.testing.assert_allclose(a.squeeze_joints, hand.squeeze_joints(a.joints))
 
 
+def test_a_lower_temperature_draws_grasps_nearer_together(tiny_prior):
+    from optigrasp.prior.sampler import shipped_prior
+
+    p, _ = blob_cloud()
+    prior = shipped_prior(tiny_prior.hand)
+    default, one = prior.sample(p, 32, seed=1), prior.sample(p, 32, seed=1, temperature=1.0)
+    np.testing.assert_array_equal(default.wrist_pos, one.wrist_pos)
+    cold = prior.sample(p, 32, seed=1, temperature=0.25)
+    assert cold.meta["temperature"] == 0.25
+    assert np.linalg.norm(cold.wrist_pos.std(axis=0)) < 0.75 * np.linalg.norm(one.wrist_pos.std(axis=0))
+    for bad in (0.0, -1.0, "warm", 11.0):
+        with pytest.raises(InvalidConfig, match="temperature"):
+            prior.sample(p, 4, temperature=bad)
+
+
 def test_a_moved_cloud_gives_moved_grasps(tiny_prior, rng):
     """The canonical frame makes the prior exactly equivariant: the same grasps, moved with the cloud."""
     p, _ = blob_cloud()
