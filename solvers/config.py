@@ -17,14 +17,18 @@ __all__ = ["RefineConfig", "HAND_DEFAULTS"]
 # stopping rule, an unscaled objective and two repair linearizations: judged success 48.8 %
 # against 42.9 % with the general defaults (45.4 % with repair_max_outer 2 alone), status ok
 # 98.8 % against 97.1 %, for 18 % more IPOPT iterations per grasp (76.7 against 64.9). A hand
-# not listed takes the general defaults: Shadow, where LEAP's departures gave 39.8 % against 38.4 %
+# not listed takes the general defaults. Shadow: LEAP's departures gave 39.8 % against 38.4 %
 # judged success (528 seeds of assets/benchmarks/shadow_validation_grasps; within the noise) for
-# 44 % more IPOPT iterations. LEAP's first solves
+# 44 % more IPOPT iterations; a 3x stronger opposition term (lambda_opposition 30: the fingers'
+# touch directions balance) gave 48.3 % against 38.4 % on the 528 seeds (48.9 % against 38.6 % on
+# the 352 of perturbation seeds 7 and 11, 99.1 % within 1 mm against 98.9 %; 69 IPOPT iterations
+# against 60); lambda_opposition 100 gave 51.4 % there but 96.0 % within 1 mm. LEAP's first solves
 # also run to convergence (ipopt_first_max_iter 0): stopped after 8 iterations, judged success
 # fell to 42.1 % from 46.7 % (34 grasps gained, 45 lost) for a 13 % lower median time (the
 # same 240 seeds in one run, on a CPU where the other figures above read 46.7 %, not 48.8 %).
 HAND_DEFAULTS: dict[str, dict] = {
     "leap": {"repair_max_outer": 2, "ipopt_acceptable_iter": 0, "ipopt_obj_scaling": 1.0, "ipopt_first_max_iter": 0},
+    "shadow": {"lambda_opposition": 30.0},
 }
 
 

@@ -731,7 +731,8 @@ def test_a_hand_takes_the_general_defaults_with_its_measured_departures():
     the given fields over both."""
     from optigrasp.solvers.config import HAND_DEFAULTS
 
-    assert RefineConfig.for_hand("allegro") == RefineConfig() == RefineConfig.for_hand("shadow")
+    assert RefineConfig.for_hand("allegro") == RefineConfig()
+    assert RefineConfig.for_hand("shadow") == dataclasses.replace(RefineConfig(), lambda_opposition=30.0)
     leap = RefineConfig.for_hand(load_hand("leap"))
     assert leap == dataclasses.replace(RefineConfig(), **HAND_DEFAULTS["leap"]) != RefineConfig()
     assert RefineConfig.for_hand("leap", {"max_outer": 3}) == dataclasses.replace(leap, max_outer=3)
