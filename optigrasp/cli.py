@@ -619,7 +619,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(name)s: %(message)s")
     try:
-        return args.func(args)
+        code = args.func(args)
+        sys.stdout.flush()  # output still buffered meets a closed pipe here, not at exit (status 120)
+        return code
     except OptigraspError as e:
         print(f"optigrasp: error: {e}", file=sys.stderr)
         return 2
