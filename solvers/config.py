@@ -22,7 +22,9 @@ __all__ = ["RefineConfig", "HAND_DEFAULTS"]
 # 44 % more IPOPT iterations; a 3x stronger opposition term (lambda_opposition 30: the fingers'
 # touch directions balance) gave 48.3 % against 38.4 % on the 528 seeds (48.9 % against 38.6 % on
 # the 352 of perturbation seeds 7 and 11, 99.1 % within 1 mm against 98.9 %; 69 IPOPT iterations
-# against 60); lambda_opposition 100 gave 51.4 % there but 96.0 % within 1 mm. LEAP's first solves
+# against 60); lambda_opposition 100 gave 51.4 % there but 96.0 % within 1 mm. On Allegro's
+# benchmark (176 seeds, perturbation seed 2026) lambda_opposition 30 gave 60.2 % as the default
+# did (98.9 % within 1 mm against 100 %), so it is Shadow's alone. LEAP's first solves
 # also run to convergence (ipopt_first_max_iter 0): stopped after 8 iterations, judged success
 # fell to 42.1 % from 46.7 % (34 grasps gained, 45 lost) for a 13 % lower median time (the
 # same 240 seeds in one run, on a CPU where the other figures above read 46.7 %, not 48.8 %).
