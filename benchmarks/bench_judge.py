@@ -10,8 +10,8 @@ refined, and refined then nudged) with DexGraspBench's verdicts (its README says
 made): agreement overall, by kind and per object, the confusion, and each disagreement split
 into *near the threshold* (the judge that failed the grasp saw < 20° and < 65 mm) and *gross*.
 On the calibration grasps also the planner's settled verification (``--settle MM,DEG``, the
-default ``PlanConfig.verify_settle_m`` / ``_deg``): its verdicts against the protocol's and the
-seconds of both (``verdicts``, one core).
+default ``PlanConfig.verify_settle_m`` / ``_deg``): its verdicts against the protocol's (the
+judge's above) and the simulation seconds of both.
 """
 
 import os
@@ -65,7 +65,11 @@ def main() -> int:
             rows[f"{case}/{setting}"] = row
     from optigrasp import PlanConfig
 
-    settle = (1e-3 * float(args.settle.split(",")[0]), float(args.settle.split(",")[1])) if args.settle else (PlanConfig().verify_settle_m, PlanConfig().verify_settle_deg)
+    if args.settle:
+        mm, deg = (float(v) for v in args.settle.split(","))
+        settle = (1e-3 * mm, deg)
+    else:
+        settle = (PlanConfig().verify_settle_m, PlanConfig().verify_settle_deg)
     calibration = None if args.no_calibration else calibration_agreement(args.cases / "calibration", hand, args.workers, settle)
     if args.json:
         print(json.dumps({"cases": rows, "calibration": calibration, "provenance": provenance()}))
@@ -99,21 +103,22 @@ def calibration_agreement(folder: pathlib.Path, hand, workers: int, settle: tupl
 
     verdicts = json.loads((folder / "verdicts.json").read_text())
     agree, kinds, near, gross, dgb_only, project_only, per_object, n = [], [], 0, 0, 0, 0, {}, 0
-    protocol, settled, seconds = [], [], {"protocol": 0.0, "settled": 0.0}
+    protocol, settled, seconds = [], [], {"protocol": 0.0, "settled": 0.0}  # the judge's own verdicts are the protocol's
     settled_config = JudgeConfig(settle_m=settle[0], settle_deg=settle[1])
     for name, entry in verdicts["objects"].items():
         grasps = GraspSet.load(folder / entry["grasps"])
-        r = judge(hand, load_object(name), grasps, workers=workers)
+        obj = load_object(name)
+        r = judge(hand, obj, grasps, workers=workers)
         want = np.array(entry["success"], dtype=bool)
         same = r.success == want
         agree.extend(same.tolist())
         kinds.extend(entry["kind"])
         per_object[name] = float(same.mean())
-        obj = load_object(name)
-        for key, config, out in (("protocol", JudgeConfig(), protocol), ("settled", settled_config, settled)):
-            t = time.perf_counter()
-            out.extend(replay(hand, obj, grasps, config)[0].tolist())
-            seconds[key] += time.perf_counter() - t
+        protocol.extend(r.success.tolist())
+        seconds["protocol"] += float(r.seconds_simulation.sum())
+        t = time.perf_counter()
+        settled.extend(replay(hand, obj, grasps, settled_config)[0].tolist())
+        seconds["settled"] += time.perf_counter() - t
         for i in np.flatnonzero(~same):
             if want[i]:
                 dgb_only += 1
