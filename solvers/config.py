@@ -173,6 +173,10 @@ class RefineConfig:
     repair_max_outer_recovery: int = 12
     pregrasp_tries: tuple[tuple[float, float], ...] = ((0.05, 0.0), (0.05, 0.005), (0.1, 0.01), (0.2, 0.02), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
     pregrasp_path_checks: int = 3
+    # a grasp the first solve leaves in the object is solved once more from the first of these
+    # (opening rad, back-off m) starts that is free of the object: the prior opened and backed
+    # off along -palm normal, the prior's own proximity term unchanged; () turns it off
+    retreat_tries: tuple[tuple[float, float], ...] = ((0.1, 0.01), (0.2, 0.02), (0.3, 0.03), (0.5, 0.05), (0.8, 0.08), (1.2, 0.12), (1.5, 0.2))
     # 3 cm / 0.3 rad rather than 2 cm / 0.2 rad: judged success 64.0 % against 61.6 % on the
     # Allegro benchmark (528 seeds, 60.5 against 61.5 IPOPT iterations) and 48.3 % against
     # 41.7 % on LEAP (120 seeds; one of them left penetrating, against none)
@@ -206,6 +210,9 @@ class RefineConfig:
         object.__setattr__(self, "pregrasp_tries", tuple(tuple(float(v) for v in kv) for kv in self.pregrasp_tries))
         if not self.pregrasp_tries or any(len(kv) != 2 or min(kv) < 0 for kv in self.pregrasp_tries):
             raise InvalidConfig("pregrasp_tries must be (opening rad, back-off m) pairs, both >= 0")
+        object.__setattr__(self, "retreat_tries", tuple(tuple(float(v) for v in kv) for kv in self.retreat_tries))
+        if any(len(kv) != 2 or min(kv) < 0 for kv in self.retreat_tries):
+            raise InvalidConfig("retreat_tries must be (opening rad, back-off m) pairs, both >= 0 (or empty: no retreat)")
         for name in ("contact_threshold_m", "proximity_scale_m", "proximity_scale_rad", "touch_scale_m", "epsilon_m",
                      "activation_m", "trust_translation_m", "trust_rotation_rad", "trust_joint_rad", "step_tolerance",
                      "ipopt_tol", "ipopt_constr_viol_tol", "ipopt_acceptable_tol", "ipopt_obj_scaling", "wrench_force_n", "wrench_friction", "wrench_active_m",

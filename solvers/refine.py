@@ -7,7 +7,9 @@ hand in the object or in itself); then check the result with exact distances, no
 model, and compute a pregrasp that is itself free of the object and the squeeze posture. A last
 iterate that still penetrates (the object, or itself) is replaced by the latest earlier iterate
 — or the prior grasp itself — that passes the exact check, if there is one: the refinement never
-returns a penetrating grasp when it has seen a free one.
+returns a penetrating grasp when it has seen a free one. A grasp that has seen none (a prior so
+deep in the object that no trust-region path leads out) is solved once more from the prior
+opened and backed off along −palm normal until free (``config.retreat_tries``).
 
 Status of a refined grasp:
 ``ok`` — IPOPT converged (or reached its acceptable level) and the exact penetration is within
@@ -131,6 +133,8 @@ class Refiner:
         prior = state_from_grasp(wrist_pos, wrist_quat, theta0)
         before = lin.exact_check(prior.wrist_pos, prior.wrist_quat, theta0)
         best = self._finish(self._solve(self.problem, lin, prior, prior, before), before)
+        if best["status"] == "penetration" and cfg.retreat_tries:
+            best = self._retreat(prior, before, best)
         if cfg.squeeze == "balanced" and cfg.repair_residual > 0 and best["status"] == "ok" and not best["grip_residual"] < cfg.repair_residual:
             problem, lin2 = self._repair_problem()
             rep = self._finish(self._solve(problem, lin2, prior, best["state"], best["after"], cfg.repair_max_outer, cfg.repair_max_outer_recovery), before)
@@ -149,6 +153,30 @@ class Refiner:
         best["pregrasp"], best["pregrasp_penetration"] = self.pregrasp(best["wrist_pos"], best["wrist_quat"], best["joints"])
         best["seconds"] = time.perf_counter() - t_start
         return best
+
+    def _retreat(self, prior: GraspState, before, best: dict) -> dict:
+        """``best`` (left in the object) solved once more from the first of
+        ``config.retreat_tries`` that is free of the object:
+        its closing joints opened toward the open posture and its wrist backed off along −palm
+        normal. The new solve replaces ``best`` if it ends free; both solves' effort counts."""
+        hand, lin, cfg = self.hand, self.linearizer, self.config
+        t, q, th = prior.wrist_pos, prior.wrist_quat, prior.theta
+        n = hand.palm_normal_world(t, q, th)
+        for opening, backoff in cfg.retreat_tries:
+            step = np.clip(hand.open_posture - th, -opening, opening)
+            joints = hand.clip_joints(th + np.where(hand.closing != 0, step, 0.0))
+            # fingers opened into one another are fine: the solve's self constraints part them
+            if lin.min_distance(t - backoff * n, q, joints, cutoff=0.0) >= 0:
+                break
+        else:
+            return best
+        start = GraspState(prior.t0, prior.R0, -backoff * n, np.zeros(3), joints)
+        start_check = lin.exact_check(start.wrist_pos, start.wrist_quat, start.theta)
+        out = self._finish(self._solve(self.problem, lin, prior, start, start_check), before)
+        keep = out if self._free(out["after"]) else best
+        for key in _EFFORT:
+            keep[key] = out[key] + best[key]
+        return keep
 
     def _repair_problem(self):
         if self._repair is None:

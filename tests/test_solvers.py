@@ -400,6 +400,39 @@ def test_a_free_start_never_ends_penetrating(allegro_problem, box):
     np.testing.assert_allclose(res["wrist_pos"], t, atol=1e-12)  # the prior, the only free iterate
 
 
+@pytest.mark.parametrize("retreat", [True, False])
+def test_a_grasp_left_in_the_object_is_solved_again_from_a_retreat(allegro_problem, box, retreat):
+    """When the first solve cannot leave the object (here: its every iterate held at the start,
+    1 cm inside the box), the grasp is solved once more from the prior opened and backed off
+    along −palm normal until free (``retreat_tries``); that solve ends free. Without retreat
+    tries the grasp keeps its penetration status."""
+    hand, cfg = allegro_problem.hand, allegro_problem.config
+    t, q, th = palm_facing(hand, 0.03, -0.01)
+    tries = cfg.retreat_tries if retreat else ()
+    ref = Refiner(hand, box, dataclasses.replace(cfg, repair_residual=0.0, retreat_tries=tries), problem=allegro_problem)
+    calls = []
+
+    class Stuck:  # the problem, but the first solve's every iterate stays where it started
+        def __getattr__(self, name):
+            return getattr(allegro_problem, name)
+
+        def solve(self, x_start, *args, **kwargs):
+            out = allegro_problem.solve(x_start, *args, **kwargs)
+            calls.append(1)
+            if len(calls) <= cfg.max_outer_recovery:
+                out["x"] = np.array(x_start, float)
+            return out
+
+    ref.problem = Stuck()
+    res = ref.refine_one(t, q, th)
+    assert res["before"].penetration > 0.009
+    if retreat:
+        assert res["after"].penetration <= cfg.epsilon_m and res["status"] in SOLVED_FREE
+        assert res["outer_iterations"] > cfg.max_outer_recovery  # both solves' effort counts
+    else:
+        assert res["status"] == "penetration" and res["outer_iterations"] == cfg.max_outer_recovery
+
+
 def test_same_input_same_output(allegro_problem, box):
     hand = allegro_problem.hand
     t, q, th = palm_facing(hand, 0.03, -0.002)
