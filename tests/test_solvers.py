@@ -731,6 +731,11 @@ def test_bad_config():
         RefineConfig(squeeze_search_steps=0)
     with pytest.raises(InvalidConfig, match="pregrasp_path_checks"):
         RefineConfig(pregrasp_path_checks=-1)
+    with pytest.raises(InvalidConfig, match="retreat_tries"):
+        RefineConfig(retreat_tries=((0.1, -0.01),))
+    with pytest.raises(InvalidConfig, match="retreat_tries"):
+        RefineConfig(retreat_tries=((0.1,),))
+    assert RefineConfig(retreat_tries=[]).retreat_tries == ()  # empty: no retreat
     with pytest.raises(InvalidConfig, match="jit"):
         RefineConfig(jit="yes")
     with pytest.raises(InvalidConfig, match="jit"):
