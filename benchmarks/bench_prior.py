@@ -71,6 +71,10 @@ def summarize(rows: dict) -> dict:
             "seconds_per_success": seconds / succ if succ else None,
             "joint_std_of_successes_rad": float(np.mean(r["joint_std"])) if r["joint_std"] else None,
         }
+        if r["status"]:  # refined rows: where the failures are, by the refinement's own status
+            status, success = np.array(r["status"]), np.array(r["success"], bool)
+            out[key]["status_share"] = {v: float(np.mean(status == v)) for v in sorted(set(r["status"]))}
+            out[key]["success_by_status"] = {v: float(np.mean(success[status == v])) for v in sorted(set(r["status"]))}
     return out
 
 
@@ -109,7 +113,7 @@ def main() -> int:
     names = resolve_object_names(args.objects)
     config = RefineConfig.for_hand(hand)
     keys = ("raw", "cvae_nlp", "sampling_raw", "sampling_nlp")
-    rows = {k: {"success": [], "penetration_mm": [], "self_mm": [], "sample_seconds": [], "nlp_seconds": [], "ipopt": [], "joint_std": []} for k in keys}
+    rows = {k: {"success": [], "penetration_mm": [], "self_mm": [], "sample_seconds": [], "nlp_seconds": [], "ipopt": [], "joint_std": [], "status": []} for k in keys}
     max_frame_diff = 0.0
     t_start = time.perf_counter()
     prior.sample(np.random.default_rng(0).normal(size=(500, 3)) * 0.03, 4)  # warm-up (first torch call)
@@ -136,6 +140,7 @@ def main() -> int:
             if res is not None:
                 r["nlp_seconds"].extend(res.seconds.tolist())
                 r["ipopt"].extend(res.inner_iterations.tolist())
+                r["status"].extend(str(v) for v in res.status)
             d = diversity(grasps, verdict.success)
             if d["n"] >= 2:
                 r["joint_std"].append(d["joint_std_mean_rad"])
@@ -181,6 +186,9 @@ def main() -> int:
         print(f"{key:14s} {s['grasps']:6d} {100 * s['success']:7.1f}% {100 * s['penetration_le_1mm']:7.1f}% {100 * s['self_penetration_le_1mm']:7.1f}% "
               f"{s['sample_seconds_per_grasp']:10.4f} {fmt(s['nlp_seconds_median'], '%9.3f')} {fmt(s['ipopt_iterations_mean'], '%6.1f')} "
               f"{s['seconds_per_grasp']:8.3f} {fmt(s['seconds_per_success'], '%9.3f')} {fmt(s['joint_std_of_successes_rad'], '%9.3f')}")
+    for key, s in summary.items():
+        if "status_share" in s:
+            print(f"{key}: " + ", ".join(f"{v} {100 * share:.1f} % (success {100 * s['success_by_status'][v]:.1f} %)" for v, share in s["status_share"].items()))
     if "cvae_nlp" in summary and summary.get("sampling_nlp", {}).get("seconds_per_success"):
         ratio = summary["sampling_nlp"]["seconds_per_success"] / summary["cvae_nlp"]["seconds_per_success"]
         print(f"seconds per judged-successful grasp: sampling→nlp / cvae→nlp = {ratio:.1f}×")
