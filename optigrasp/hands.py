@@ -355,10 +355,12 @@ class HandModel:
         """The squeeze posture: every closing joint flexed further by ``squeeze_delta``, clipped."""
         return self.clip_joints(np.asarray(joints, dtype=float) + self.squeeze_delta * self.closing)
 
-    def pregrasp_joints(self, joints: np.ndarray) -> np.ndarray:
-        """The pregrasp posture: closing joints opened by up to ``pregrasp_open`` toward the open posture."""
+    def pregrasp_joints(self, joints: np.ndarray, opening: float | None = None) -> np.ndarray:
+        """The pregrasp posture: closing joints opened by up to ``opening`` rad (default
+        ``pregrasp_open``) toward the open posture."""
         th = np.asarray(joints, dtype=float)
-        step = np.clip(self.open_posture - th, -self.pregrasp_open, self.pregrasp_open)
+        opening = self.pregrasp_open if opening is None else opening
+        step = np.clip(self.open_posture - th, -opening, opening)
         return self.clip_joints(th + np.where(self.closing != 0, step, 0.0))
 
     def palm_normal_world(self, wrist_pos, wrist_quat, joints) -> np.ndarray:

@@ -163,8 +163,7 @@ class Refiner:
         t, q, th = prior.wrist_pos, prior.wrist_quat, prior.theta
         n = hand.palm_normal_world(t, q, th)
         for opening, backoff in cfg.retreat_tries:
-            step = np.clip(hand.open_posture - th, -opening, opening)
-            joints = hand.clip_joints(th + np.where(hand.closing != 0, step, 0.0))
+            joints = hand.pregrasp_joints(th, opening)
             # fingers opened into one another are fine: the solve's self constraints part them
             if lin.min_distance(t - backoff * n, q, joints, cutoff=0.0) >= 0:
                 break
@@ -414,8 +413,7 @@ class Refiner:
         allowed = max(cfg.self_epsilon_m, lin.self_penetration(t, q, th))
         best, best_key = None, None
         for opening, backoff in cfg.pregrasp_tries:
-            step = np.clip(hand.open_posture - th, -opening, opening)
-            cand = (t - backoff * n, q.copy(), hand.clip_joints(th + np.where(hand.closing != 0, step, 0.0)))
+            cand = (t - backoff * n, q.copy(), hand.pregrasp_joints(th, opening))
             # penetration depths only: distances beyond 0 need not be searched (cutoff 0)
             pen = max(0.0, -lin.min_distance(*cand, cutoff=0.0))
             way = np.inf if pen > 0 else 0.0  # the way's penetration, once the candidate is free
