@@ -47,6 +47,7 @@ def main() -> int:
     from optigrasp.evaluation.judge import JudgeConfig, verdicts
     from optigrasp.grasps import GraspSet
     from optigrasp.objects import load_object
+    from optigrasp.planner import PlanConfig
     from optigrasp.provenance import provenance
     from optigrasp.solvers.config import RefineConfig
     from optigrasp.solvers.refine import refine
@@ -57,8 +58,13 @@ def main() -> int:
         print(f"refine_dataset: error: {source.root} holds {source.hand} grasps, not {hand.name}", file=sys.stderr)
         return 2
     config = RefineConfig.for_hand(hand)
-    judge_config = dataclasses.replace(JudgeConfig(), settle_m=0.0005, settle_deg=0.5)
+    plan = PlanConfig()  # pushes ended once settled, as plan_grasp's verification
+    judge_config = dataclasses.replace(JudgeConfig(), settle_m=plan.verify_settle_m, settle_deg=plan.verify_settle_deg)
     objects = {}
+
+    def totals() -> tuple[int, int]:  # grasps kept, grasps refined
+        return sum(o["grasps"] for o in objects.values()), sum(o["attempts"] for o in objects.values())
+
     index = args.out / "index.json"
     if index.is_file():
         earlier = GraspDataset(args.out).index
@@ -80,19 +86,19 @@ def main() -> int:
         rng = np.random.default_rng([args.seed, n_obj])
         pick = np.sort(rng.permutation(len(grasps))[: max(1, int(round(args.fraction * len(grasps))))])
         t0 = time.perf_counter()
-        res = refine(hand, load_object(name), grasps.subset(pick), config, workers=args.workers)
+        obj = load_object(name)
+        res = refine(hand, obj, grasps.subset(pick), config, workers=args.workers)
         ok = np.flatnonzero(res.status == "ok")
         success = np.zeros(len(pick), bool)
         if len(ok):
-            success[ok], _ = verdicts(hand, load_object(name), res.grasps.subset(ok), judge_config, workers=args.workers)
+            success[ok], _ = verdicts(hand, obj, res.grasps.subset(ok), judge_config, workers=args.workers)
         keep = np.flatnonzero(success)
         per_tax = np.bincount(taxonomy[pick], minlength=len(source.taxonomies))
         meta = {"source": str(source.root), "fraction": args.fraction, "seed": args.seed, "refined": int(len(pick)),
                 "status_ok": int(len(ok)), "kept": int(len(keep)), "seconds": time.perf_counter() - t0, "object": name}
         write_shard(args.out, name, 0, res.grasps.subset(keep), taxonomy[pick][keep], len(pick), per_tax, meta)
         objects[name] = {"grasps": int(len(keep)), "attempts": int(len(pick)), "units": 1}
-        kept = sum(o["grasps"] for o in objects.values())
-        refined = sum(o["attempts"] for o in objects.values())
+        kept, refined = totals()
         write_json_atomic(args.out / "index.json", {
             "format": FORMAT, "hand": hand.name, "joint_names": list(hand.joint_names), "taxonomies": list(source.taxonomies),
             "seed": args.seed, "command": "python tools/refine_dataset.py " + " ".join(sys.argv[1:]),
@@ -100,8 +106,7 @@ def main() -> int:
             "objects": dict(sorted(objects.items())), "totals": {"grasps": kept, "attempts": refined, "objects": len(objects)},
             "provenance": provenance(),
         })
-    kept = sum(o["grasps"] for o in objects.values())
-    refined = sum(o["attempts"] for o in objects.values())
+    kept, refined = totals()
     print(f"{kept} of {refined} refined grasps kept ({100 * kept / max(refined, 1):.1f} %) on {len(objects)} objects -> {args.out}")
     return 0
 
