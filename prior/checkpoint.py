@@ -81,11 +81,20 @@ def shipped_checkpoint(kind: str, hand_name: str) -> pathlib.Path:
 
 def claim_run(out, settings: dict) -> pathlib.Path:
     """Make the run folder ``out`` and record ``settings`` in its settings.json; a folder holding a
-    run of other settings is refused (InvalidConfig): its schedule and data would not continue."""
+    run of other settings is refused (InvalidConfig): its schedule and data would not continue.
+    The torch thread count (``settings["train"]["threads"]``) may change between sittings: it
+    does not enter the model."""
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "settings.json"
-    if path.is_file() and json.loads(path.read_text()) != json.loads(json.dumps(settings)):
+
+    def binding(s: dict) -> dict:
+        s = json.loads(json.dumps(s))
+        if isinstance(s.get("train"), dict):
+            s["train"].pop("threads", None)
+        return s
+
+    if path.is_file() and binding(json.loads(path.read_text())) != binding(settings):
         raise InvalidConfig(f"{out}: holds a run with other settings ({path}); use another --out, or the same settings to resume it")
     write_json_atomic(path, settings)
     return out

@@ -346,6 +346,11 @@ def test_training_resumes_where_it_stopped_and_ships_a_loadable_checkpoint(tmp_p
     assert len(prior.sample(blob_cloud()[0], 3)) == 3
     with pytest.raises(InvalidConfig, match="other settings"):
         training.train_cvae(allegro, dataset, tmp_path / "a", dataclasses.replace(config, latent=2), train, progress=False)
+    # another thread count continues the run (it does not enter the model)
+    threads = torch.get_num_threads()
+    again = training.train_cvae(allegro, dataset, tmp_path / "a", config, dataclasses.replace(train, threads=2), progress=False)
+    torch.set_num_threads(threads)
+    assert again == path
 
 
 def test_fine_tuning_needs_a_model_of_the_same_sizes(tmp_path, tiny_prior, allegro):
