@@ -95,6 +95,7 @@ class PlanConfig:
             (also at 0.2 mm and 1 mm), in 48 % of its time (docs/judge.md).
         learned_steps: steps of the learned refinement (1–3; ``refine="learned"``, ``"learned+nlp"``).
         refine_checkpoint: the learned refinement's checkpoint (default: the shipped one).
+        prior_checkpoint: a CVAE checkpoint of the hand (``prior="cvae"``; default: the shipped one).
     """
 
     candidates: int = 4
@@ -111,6 +112,7 @@ class PlanConfig:
     verify_settle_deg: float = 0.5
     learned_steps: int = 2
     refine_checkpoint: str | None = None
+    prior_checkpoint: str | None = None
 
     def __post_init__(self):
         for name in ("candidates", "sampling_attempts"):
@@ -129,7 +131,7 @@ class PlanConfig:
             raise InvalidConfig("completion_margin_reach_m must be > 0")
         if not (isinstance(self.learned_steps, int) and 1 <= self.learned_steps <= 3):
             raise InvalidConfig(f"learned_steps must be 1, 2 or 3; got {self.learned_steps!r}")
-        for name in ("completion_checkpoint", "refine_checkpoint"):
+        for name in ("completion_checkpoint", "refine_checkpoint", "prior_checkpoint"):
             if getattr(self, name) is not None:
                 object.__setattr__(self, name, str(getattr(self, name)))
         from optigrasp.solvers.config import RefineConfig
@@ -264,9 +266,10 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     t0 = time.perf_counter()
     n_candidates = config.candidates * int(num_grasps)
     if prior == "cvae":
-        from optigrasp.prior.sampler import shipped_prior
+        from optigrasp.prior.sampler import GraspPrior, shipped_prior
 
-        candidates = shipped_prior(hand).sample(planned_on, n_candidates, seed=seed)
+        model = shipped_prior(hand) if config.prior_checkpoint is None else GraspPrior.load(hand, config.prior_checkpoint)
+        candidates = model.sample(planned_on, n_candidates, seed=seed)
     else:
         from optigrasp.evaluation.datagen import sample_grasps
 

@@ -213,6 +213,20 @@ def test_a_hand_without_a_shipped_prior_is_refused(box_cloud, monkeypatch, tmp_p
         sampler._shipped.cache_clear()
 
 
+def test_another_prior_checkpoint_is_used_and_one_of_another_hand_refused(box_cloud):
+    """``PlanConfig.prior_checkpoint`` replaces the shipped CVAE: the same file gives the shipped
+    grasps, LEAP's checkpoint on Allegro is refused by name."""
+    from optigrasp import assets
+    from optigrasp.planner import PlanConfig
+
+    kwargs = dict(num_grasps=2, refine="none", verify=None, seed=0)
+    shipped = optigrasp.plan_grasp(box_cloud, **kwargs)
+    same = optigrasp.plan_grasp(box_cloud, config=PlanConfig(prior_checkpoint=assets.path("checkpoints", "cvae_allegro.pt")), **kwargs)
+    np.testing.assert_array_equal(same.joints, shipped.joints)
+    with pytest.raises(InvalidCheckpoint, match="leap"):
+        optigrasp.plan_grasp(box_cloud, config=PlanConfig(prior_checkpoint=assets.path("checkpoints", "cvae_leap.pt")), **kwargs)
+
+
 def write_pcd(path, points, binary: bool):
     header = ["# .PCD v0.7", "VERSION 0.7", "FIELDS x y z intensity", "SIZE 4 4 4 4", "TYPE F F F F", "COUNT 1 1 1 1",
               f"WIDTH {len(points)}", "HEIGHT 1", "VIEWPOINT 0 0 0 1 0 0 0", f"POINTS {len(points)}", f"DATA {'binary' if binary else 'ascii'}"]
