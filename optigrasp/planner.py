@@ -93,6 +93,10 @@ class PlanConfig:
             ``JudgeConfig.settle_m``; 0 pushes for the protocol's full 2 s). On 174 refined grasps of
             22 validation objects the verdicts at 0.5 mm / 0.5° were the protocol's in every case
             (also at 0.2 mm and 1 mm), in 48 % of its time (docs/judge.md).
+        verify_fields: JudgeConfig fields over the protocol's for verification (after the
+            tolerance and the settling above), as (name, value) pairs: e.g. ``(("friction",
+            (0.5, 0.02)),)`` keeps only grasps that hold at a lower friction than the protocol's.
+            Default: none (the protocol's own).
         learned_steps: steps of the learned refinement (1–3; ``refine="learned"``, ``"learned+nlp"``).
         refine_checkpoint: the learned refinement's checkpoint (default: the shipped one).
         prior_checkpoint: a CVAE checkpoint of the hand (``prior="cvae"``; default: the shipped one).
@@ -110,6 +114,7 @@ class PlanConfig:
     verify_tolerance: float = 1.0
     verify_settle_m: float = 0.0005
     verify_settle_deg: float = 0.5
+    verify_fields: tuple = ()
     learned_steps: int = 2
     refine_checkpoint: str | None = None
     prior_checkpoint: str | None = None
@@ -138,6 +143,14 @@ class PlanConfig:
 
         object.__setattr__(self, "refine_fields", tuple((str(k), v) for k, v in dict(self.refine_fields).items()))
         RefineConfig.from_dict(dict(self.refine_fields))  # a bad field fails here, before any work
+        object.__setattr__(self, "verify_fields", tuple((str(k), tuple(v) if isinstance(v, list) else v) for k, v in dict(self.verify_fields).items()))
+        if self.verify_fields:
+            from optigrasp.evaluation.judge import JudgeConfig
+
+            unknown = sorted(set(dict(self.verify_fields)) - {f.name for f in dataclasses.fields(JudgeConfig)})
+            if unknown:
+                raise InvalidConfig(f"verify_fields: {unknown} are not JudgeConfig fields")
+            JudgeConfig(**dict(self.verify_fields))  # a bad value fails here, before any work
 
 
 def _choice(name: str, value, choices) -> None:
@@ -297,7 +310,8 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         base = JudgeConfig()
         judge_config = dataclasses.replace(base, max_translation_m=config.verify_tolerance * base.max_translation_m,
                                            max_rotation_deg=config.verify_tolerance * base.max_rotation_deg,
-                                           settle_m=config.verify_settle_m, settle_deg=config.verify_settle_deg)
+                                           settle_m=config.verify_settle_m, settle_deg=config.verify_settle_deg,
+                                           **dict(config.verify_fields))
     chunks, done, verified, all_grasps = [], 0, 0, None
     rows = {"status": [], "grip": [], "passed": [], "refined_ok": []}
     iterations = []

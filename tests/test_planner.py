@@ -84,6 +84,11 @@ def test_verification_allows_the_share_of_the_judges_limits_asked_for(box_cloud)
     assert full.status.tolist() == loose.status.tolist()
     with pytest.raises(InvalidConfig, match="verify_settle"):
         optigrasp.PlanConfig(verify_settle_m=-1.0)
+    # verify_fields: the judge's own fields for verification; without friction nothing holds
+    slippery = optigrasp.plan_grasp(box_cloud, num_grasps=2, seed=0, config=optigrasp.PlanConfig(candidates=1, verify_fields=(("friction", (0.01, 0.0)),)))
+    assert "verified" not in set(slippery.status)
+    with pytest.raises(InvalidConfig, match="not JudgeConfig fields"):
+        optigrasp.PlanConfig(verify_fields=(("friction_coefficient", 0.5),))
 
 
 def test_same_seed_same_grasps(box_cloud):
