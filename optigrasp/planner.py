@@ -94,9 +94,13 @@ class PlanConfig:
             22 validation objects the verdicts at 0.5 mm / 0.5° were the protocol's in every case
             (also at 0.2 mm and 1 mm), in 48 % of its time (docs/judge.md).
         verify_fields: JudgeConfig fields over the protocol's for verification (after the
-            tolerance and the settling above), as (name, value) pairs: e.g. ``(("friction",
-            (0.5, 0.02)),)`` keeps only grasps that hold at a lower friction than the protocol's.
-            Default: none (the protocol's own).
+            tolerance and the settling above), as (name, value) pairs. Default: sliding friction
+            0.4 instead of the protocol's 0.6, so that only grasps that hold with a margin pass:
+            the cloud's geometry is not the object's, and a grip that holds on it at 0.6 only
+            just may slip on the true object. On complete clouds of the 65 validation objects
+            (4 grasps each, judged on the true mesh at 0.6) it raised success from 70.4 % to
+            74.6 % (0.3: the same, slower); on single views 46.2 % to 47.3 % (docs/planner.md).
+            ``()`` verifies with the protocol's own settings.
         learned_steps: steps of the learned refinement (1–3; ``refine="learned"``, ``"learned+nlp"``).
         refine_checkpoint: the learned refinement's checkpoint (default: the shipped one).
         prior_checkpoint: a CVAE checkpoint of the hand (``prior="cvae"``; default: the shipped one).
@@ -114,7 +118,7 @@ class PlanConfig:
     verify_tolerance: float = 1.0
     verify_settle_m: float = 0.0005
     verify_settle_deg: float = 0.5
-    verify_fields: tuple = ()
+    verify_fields: tuple = (("friction", (0.4, 0.02)),)
     learned_steps: int = 2
     refine_checkpoint: str | None = None
     prior_checkpoint: str | None = None
