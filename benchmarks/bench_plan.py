@@ -1,6 +1,6 @@
 """Planner benchmark: plan_grasp(cloud) end to end, judged on the true mesh.
 
-    python benchmarks/bench_plan.py [--objects validation] [--stride 4] [--num 4] [--rows complete,complete_noverify,single,complete_w2]
+    python benchmarks/bench_plan.py [--objects validation] [--stride 4] [--num 4] [--rows complete,complete_told,complete_noverify,single,complete_w2]
                                     [--seed 0] [--judge-workers 2] [--refine-set NAME=JSON] [--plan-set NAME=JSON] [--json OUT.json]
 
 For every ``--stride``-th object of ``--objects``: a **complete** cloud (2048 surface samples of
@@ -9,6 +9,8 @@ the mesh, moved to a random rigid frame, seeded per object) and a **single** dep
 with ``plan_grasp`` (the shipped CVAE, the NLP) and a row's own settings:
 
 - ``complete``: complete clouds, verified in MuJoCo, one worker;
+- ``complete_told``: the same, told that the cloud is complete (``view="complete"``) instead of
+  deciding it (``view="auto"``): what a wrong decision costs;
 - ``complete_noverify``: the same without verification;
 - ``complete_w2``: verified, two workers;
 - ``single``: single views, verified, one worker.
@@ -33,6 +35,7 @@ import numpy as np
 
 ROWS = {
     "complete": {"input": "complete", "verify": "mujoco", "workers": 1},
+    "complete_told": {"input": "complete", "verify": "mujoco", "workers": 1, "view": "complete"},
     "complete_noverify": {"input": "complete", "verify": None, "workers": 1},
     "complete_w2": {"input": "complete", "verify": "mujoco", "workers": 2},
     "single": {"input": "single", "verify": "mujoco", "workers": 1},
@@ -103,7 +106,7 @@ def main() -> int:
         for name in names:
             cloud, to_mesh = inputs[name][spec["input"]]
             g = plan_grasp(cloud, hand=hand, num_grasps=args.num, verify=spec["verify"], workers=spec["workers"], seed=args.seed,
-                           config=plan_config)
+                           view=spec.get("view", "auto"), config=plan_config)
             for k, v in g.meta["seconds"].items():
                 rec["seconds"][k] = rec["seconds"].get(k, 0.0) + v
             if g.meta["ipopt_iterations_mean"] is not None:
