@@ -8,8 +8,8 @@ Three measurements, each with ``workers=1`` and ``workers=2``:
   own parallel speed-up, with nothing of the project in it);
 - ``refine`` of ``--grasps`` CVAE samples of ``--object`` (wall time, and the sum of the solves'
   own times: it grows when the two solves slow each other down);
-- ``verdicts`` of the refined grasps (the planner's verification: settled pushes, friction as
-  ``PlanConfig.verify_fields``).
+- ``verdicts`` of the refined grasps (the planner's verification:
+  ``PlanConfig.verification_judge_config()``).
 
 The planner's time per grasp with ``workers=2`` cannot fall below what the first line allows.
 """
@@ -19,7 +19,6 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse
-import dataclasses
 import multiprocessing
 import sys
 import time
@@ -44,7 +43,8 @@ def main() -> int:
     args = parser.parse_args()
 
     t = time.perf_counter()
-    burn(args.loop), burn(args.loop)
+    burn(args.loop)
+    burn(args.loop)
     serial = time.perf_counter() - t
     t = time.perf_counter()
     with multiprocessing.get_context("fork").Pool(2) as pool:
@@ -55,7 +55,7 @@ def main() -> int:
     import trimesh
 
     from optigrasp import load_hand
-    from optigrasp.evaluation.judge import JudgeConfig, verdicts
+    from optigrasp.evaluation.judge import verdicts
     from optigrasp.objects import load_object, object_path
     from optigrasp.planner import PlanConfig
     from optigrasp.prior.sampler import shipped_prior
@@ -67,8 +67,7 @@ def main() -> int:
     points, _ = trimesh.sample.sample_surface(trimesh.load(object_path(args.object), force="mesh"), 2048, seed=0)
     grasps = shipped_prior(hand).sample(points, args.grasps, seed=0)
     config = RefineConfig.for_hand(hand)
-    plan = PlanConfig()
-    judge_config = dataclasses.replace(JudgeConfig(), settle_m=plan.verify_settle_m, settle_deg=plan.verify_settle_deg, **dict(plan.verify_fields))
+    judge_config = PlanConfig().verification_judge_config()
     refine(hand, obj, grasps.subset(np.arange(1)), config)  # builds and compiles the NLP once
     for _ in range(args.repeats):
         for workers in (1, 2):

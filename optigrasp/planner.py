@@ -156,6 +156,16 @@ class PlanConfig:
                 raise InvalidConfig(f"verify_fields: {unknown} are not JudgeConfig fields")
             JudgeConfig(**dict(self.verify_fields))  # a bad value fails here, before any work
 
+    def verification_judge_config(self):
+        """The JudgeConfig of verification: the protocol's, at ``verify_tolerance`` of its limits,
+        pushes ended once settled, and ``verify_fields`` over it."""
+        from optigrasp.evaluation.judge import JudgeConfig
+
+        base = JudgeConfig()
+        return dataclasses.replace(base, max_translation_m=self.verify_tolerance * base.max_translation_m,
+                                   max_rotation_deg=self.verify_tolerance * base.max_rotation_deg,
+                                   settle_m=self.verify_settle_m, settle_deg=self.verify_settle_deg, **dict(self.verify_fields))
+
 
 def _choice(name: str, value, choices) -> None:
     if value not in choices:
@@ -309,13 +319,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
             fields["grasp_clearance_m"] = config.partial_clearance_m
         refine_config = RefineConfig.for_hand(hand, fields)
     if verify == "mujoco":
-        from optigrasp.evaluation.judge import JudgeConfig
-
-        base = JudgeConfig()
-        judge_config = dataclasses.replace(base, max_translation_m=config.verify_tolerance * base.max_translation_m,
-                                           max_rotation_deg=config.verify_tolerance * base.max_rotation_deg,
-                                           settle_m=config.verify_settle_m, settle_deg=config.verify_settle_deg,
-                                           **dict(config.verify_fields))
+        judge_config = config.verification_judge_config()
     chunks, done, verified, all_grasps = [], 0, 0, None
     rows = {"status": [], "grip": [], "passed": [], "refined_ok": []}
     iterations = []
