@@ -439,7 +439,7 @@ def _train_completion(args, command: str | None) -> int:
     objects = resolve_object_names(args.objects or "train")
     views = ViewConfig(views_per_object=args.views_per_object, seed=args.seed)
     train = CompletionTrainConfig(epochs=args.epochs or 25, batch_size=args.batch_size or 32, lr=args.lr, seed=args.seed, threads=args.threads)
-    path = train_completion(args.out, objects, views=views, train=train, progress=sys.stderr.isatty(), command=command)
+    path = train_completion(args.out, objects, views=views, train=train, progress=sys.stderr.isatty(), command=command, init=args.init)
     print(f"checkpoint {path} (sidecar {path.with_suffix('.json')})")
     return 0
 
@@ -588,7 +588,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=_positive_int, default=2)
     p.add_argument("--weight", action="append", default=[], metavar="LOSS=W", help="a loss weight (cvae: kl, hand, joint, contact_h2o, contact_o2h, penetration, sample_penetration, sample_contact; "
                    "refine: contact, penetration, distance); repeatable")
-    p.add_argument("--init", help="start from the weights of this CVAE checkpoint (fine-tuning)")
+    p.add_argument("--init", help="cvae, completion: start from the weights of this checkpoint of the same kind and sizes (fine-tuning)")
     p.add_argument("--kl-warmup-epochs", type=int, default=5, help="epochs over which the KL weight ramps up (0 when fine-tuning)")
     p.set_defaults(func=_cmd_train)
     return parser

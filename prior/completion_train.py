@@ -191,9 +191,14 @@ def evaluate(net: CompletionNet, sets, pairs: np.ndarray, net_config, train: Com
 
 
 def train_completion(out_dir, objects: list[str], config: CompletionConfig | None = None, views: ViewConfig | None = None,
-                     train: CompletionTrainConfig | None = None, progress: bool = True, command: str | None = None) -> pathlib.Path:
+                     train: CompletionTrainConfig | None = None, progress: bool = True, command: str | None = None,
+                     init=None) -> pathlib.Path:
     """Make the views of ``objects`` and train (or resume training) the completion network on them;
-    returns the checkpoint path."""
+    returns the checkpoint path.
+
+    ``init``: a completion checkpoint of the same sizes whose weights the run starts from
+    (fine-tuning, e.g. on more views with a lower ``lr``); a resumed run continues from its own
+    state instead."""
     config = config or CompletionConfig()
     views = views or ViewConfig()
     train = train or CompletionTrainConfig()
@@ -201,7 +206,7 @@ def train_completion(out_dir, objects: list[str], config: CompletionConfig | Non
         raise InvalidConfig("completion training needs at least two objects (one is held out for validation)")
     torch.set_num_threads(train.threads)
     settings = {"completion": config.to_dict(), "views": dataclasses.asdict(views), "train": dataclasses.asdict(train),
-                "objects": list(objects)}
+                "objects": list(objects), "init": str(init) if init else None}
     out = claim_run(out_dir, settings)
     started = provenance()
     sets = _view_sets(out, list(objects), views, progress)
@@ -210,6 +215,13 @@ def train_completion(out_dir, objects: list[str], config: CompletionConfig | Non
     val_pairs, train_pairs = _pairs(np.sort(order[:n_val]), sets), _pairs(np.sort(order[n_val:]), sets)
     torch.manual_seed(train.seed)
     net = CompletionNet(config)
+    if init is not None:
+        from optigrasp.prior.checkpoint import load_checkpoint
+
+        weights, side = load_checkpoint(init, KIND)
+        if side.get("config") != config.to_dict():
+            raise InvalidConfig(f"{init}: a network of other sizes ({side.get('config')}) cannot start this run ({config.to_dict()})")
+        net.load_state_dict(weights)
     opt = torch.optim.Adam(net.parameters(), lr=train.lr)
     steps = int(np.ceil(len(train_pairs) / train.batch_size))
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=train.epochs * steps, eta_min=train.lr / 20)
@@ -248,7 +260,7 @@ def train_completion(out_dir, objects: list[str], config: CompletionConfig | Non
     sidecar = {
         "kind": KIND, "hand": None, "config": config.to_dict(), "views": dataclasses.asdict(views), "train": dataclasses.asdict(train),
         "frame": "camera frame (x right, y down, z away from the camera), centred on the view's centroid, divided by 0.1 m",
-        "train_objects": int(len(objects) - n_val), "val_objects": int(n_val), "train_views": int(len(train_pairs)),
+        "train_objects": int(len(objects) - n_val), "val_objects": int(n_val), "train_views": int(len(train_pairs)), "init": settings["init"],
         "final_val_chamfer_l1_mm": val, "command": command, "provenance": started,
     }
     return save_checkpoint(out / f"{KIND}_{SHIPPED_NAME}.pt", net.state_dict(), sidecar)

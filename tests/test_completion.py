@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -110,6 +111,15 @@ def test_one_training_epoch_lowers_the_chamfer(tmp_path):
     assert (tmp_path / "run" / "views" / "box_v00.npz").stat().st_mtime_ns == before
     with pytest.raises(InvalidConfig, match="other settings"):
         train_completion(tmp_path / "run", ["box_v00", "sphere_v00"], config, views, train, progress=False)
+    # fine-tuning starts from the checkpoint's weights: its first epoch is already near the end
+    one = CompletionTrainConfig(epochs=1, batch_size=4, target_points=128, lr=1e-4)
+    tuned = train_completion(tmp_path / "tuned", ["box_v00", "sphere_v00", "cylinder_v00"], config, views, one, progress=False, init=path)
+    first = json.loads((tmp_path / "tuned" / "log.jsonl").read_text().splitlines()[0])
+    assert first["train_loss_mm"] < 0.5 * (log[0]["train_loss_mm"] + log[-1]["train_loss_mm"])
+    assert C.CompletionModel.load(tuned).sidecar["init"] == str(path)
+    with pytest.raises(InvalidConfig, match="other sizes"):
+        train_completion(tmp_path / "wider", ["box_v00", "sphere_v00", "cylinder_v00"], dataclasses.replace(config, feature=64), views, one,
+                         progress=False, init=path)
 
 
 def test_the_shipped_network_completes_views_of_objects_it_never_saw():
