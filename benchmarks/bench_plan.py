@@ -101,7 +101,7 @@ def main() -> int:
     results = {}
     for row in rows:
         spec = ROWS[row]
-        rec = {"success": [], "verified": [], "pen_mm": [], "seconds": {}, "returned": 0, "ipopt": [], "decided_partial": 0}
+        rec = {"success": [], "verified": [], "pen_mm": [], "failure": [], "contacts": [], "seconds": {}, "returned": 0, "ipopt": [], "decided_partial": 0}
         t_row = time.perf_counter()
         for name in names:
             cloud, to_mesh = inputs[name][spec["input"]]
@@ -118,9 +118,13 @@ def main() -> int:
                 rec["success"].extend(v.success.tolist())
                 rec["verified"].extend((g.status == "verified").tolist())
                 rec["pen_mm"].extend(v.penetration_depth_mm.tolist())
+                rec["failure"].extend(v.failure.tolist())
+                rec["contacts"].extend(v.contact_count_squeezed.tolist())
             print(f"{row:18s} {name:14s} {len(g)} grasps, true-mesh success {np.mean(v.success) if len(g) else 0:4.0%}, "
                   f"{g.meta['seconds']['total']:.2f} s", flush=True)
         success, verified, pen = np.array(rec["success"]), np.array(rec["verified"]), np.array(rec["pen_mm"])
+        failure, contacts = np.array(rec["failure"], dtype=str), np.array(rec["contacts"], dtype=float)
+        lost = verified & ~success  # verified on the cloud's geometry, failed on the true mesh
         results[row] = {
             **spec, "objects": len(names), "returned": rec["returned"],
             "success": float(success.mean()) if len(success) else None,
@@ -130,6 +134,10 @@ def main() -> int:
             "seconds": rec["seconds"], "seconds_per_returned_grasp": rec["seconds"].get("total", 0.0) / max(1, rec["returned"]),
             "ipopt_iterations_mean": float(np.mean(rec["ipopt"])) if rec["ipopt"] else None,
             "decided_partial": rec["decided_partial"], "wall_seconds": time.perf_counter() - t_row,
+            # why verified grasps fail on the true mesh, and how many bodies touch it after the squeeze
+            "verified_failures": {str(k): int(n) for k, n in zip(*np.unique(failure[lost], return_counts=True))},
+            "contacts_squeezed_verified_success": float(np.nanmean(contacts[verified & success])) if (verified & success).any() else None,
+            "contacts_squeezed_verified_failed": float(np.nanmean(contacts[lost])) if lost.any() else None,
         }
     print()
     print(f"{'row':18s} {'grasps':>6s} {'success':>8s} {'of verified':>11s} {'≤1 mm':>6s} {'s/grasp':>8s} {'ipopt':>6s}  seconds per stage (all objects)")
@@ -138,6 +146,11 @@ def main() -> int:
         stages = ", ".join(f"{k} {v:.1f}" for k, v in r["seconds"].items() if k != "total")
         print(f"{row:18s} {r['returned']:6d} {fmt(r['success'] and 100 * r['success'], '%7.1f%%')} {fmt(r['success_of_verified'] and 100 * r['success_of_verified'], '%10.1f%%')} "
               f"{fmt(r['within_1mm'] and 100 * r['within_1mm'], '%5.1f%%')} {r['seconds_per_returned_grasp']:8.3f} {fmt(r['ipopt_iterations_mean'], '%6.1f')}  {stages}")
+    print()
+    print("verified grasps that fail on the true mesh, by reason; bodies touching the true mesh after the squeeze (held / failed):")
+    for row, r in results.items():
+        reasons = ", ".join(f"{k} {n}" for k, n in r["verified_failures"].items()) or "none"
+        print(f"{row:18s} {reasons}; contacts {fmt(r['contacts_squeezed_verified_success'], '%.1f')} / {fmt(r['contacts_squeezed_verified_failed'], '%.1f')}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"rows": results, "objects": names, "argv": sys.argv[1:], "provenance": provenance()}, indent=1))
