@@ -90,6 +90,7 @@ def main() -> int:
     parser.add_argument("--judge-workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--temperature", type=float, default=1.0, help="the prior's latents drawn from N(0, T² I)")
+    parser.add_argument("--refine-set", action="append", default=[], metavar="NAME=JSON", help="a RefineConfig field over the hand's defaults; repeatable")
     parser.add_argument("--json", type=pathlib.Path, help="write the figures here")
     args = parser.parse_args()
 
@@ -111,7 +112,7 @@ def main() -> int:
     hand = load_hand(args.hand)
     prior = GraspPrior.load(hand, args.checkpoint)
     names = resolve_object_names(args.objects)
-    config = RefineConfig.for_hand(hand)
+    config = RefineConfig.for_hand(hand, {name: json.loads(value) for name, _, value in (item.partition("=") for item in args.refine_set)})
     keys = ("raw", "cvae_nlp", "sampling_raw", "sampling_nlp")
     rows = {k: {"success": [], "penetration_mm": [], "self_mm": [], "sample_seconds": [], "nlp_seconds": [], "ipopt": [], "joint_std": [], "status": []} for k in keys}
     max_frame_diff = 0.0

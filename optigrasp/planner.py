@@ -7,9 +7,10 @@ The stages, each timed (``grasps.meta["seconds"]``):
 
 1. **input**: the cloud is read (:func:`optigrasp.cloud_io.read_cloud` for a file) and validated
    (:class:`~optigrasp.cloud.PointCloud`);
-2. **view**: ``view="auto"`` scores how much of the cloud one viewpoint sees
-   (:func:`optigrasp.views.single_view_score`) and calls it a single view above
-   ``SINGLE_VIEW_THRESHOLD``; ``view="partial"`` or ``"complete"`` says so instead;
+2. **view**: ``view="auto"`` scores how much of the cloud is visible from the camera's side, −z
+   (:func:`optigrasp.views.camera_view_score`: a single view comes in its camera frame, as
+   completion needs) and calls it a single view above ``SINGLE_VIEW_THRESHOLD``;
+   ``view="partial"`` or ``"complete"`` says so instead;
 3. **completion** (single views only): the view, in its camera frame (z away from the camera),
    is completed (``completion="learned"``: :func:`optigrasp.prior.completion.complete_cloud`;
    ``"extrude"``, ``"mirror"``: geometric guesses; ``"none"``: planned on as it is); the view's
@@ -69,7 +70,15 @@ class PlanConfig:
             (``grasp_clearance_m``; the squeeze still closes to contact), since a cloud's
             geometry only approximates the object between its points: on complete clouds of 17
             validation objects, 91 % of the grasps were within 1 mm of the true mesh at the
-            NLP's 0.5 mm, 97 % at 2 mm, 100 % at 3 mm (benchmarks/bench_plan.py).
+            NLP's 0.5 mm, 97 % at 2 mm, 100 % at 3 mm (benchmarks/bench_plan.py); and a squeeze
+            that pushes each finger with 8 N rather than the NLP's 3 N (``squeeze_force_n``): the
+            cloud's geometry (a completion's above all) misplaces the surface by millimetres, and a
+            squeeze that stops at 3 N closes too little to reach the true surface when it lies
+            deeper. On the 65 validation objects (4 grasps each, judged on the true mesh) it
+            raised success from 47.3 % to 61.5 % on single views and from 74.6 % to 84.6 % on
+            complete clouds; on single views of 32 training objects from 49.2 % to 61.7 %; 6 N
+            and 10 N did as well, 15 N worse (fingers slam; docs/planner.md). ``refine()`` on a
+            true mesh keeps 3 N (there 8 N gave no gain: 73.3 % against 75.4 %, bench_prior.py).
         partial_clearance_m: ``grasp_clearance_m`` for a completed single view. Default 0.5 mm (the
             NLP's own): the completion's error (~4 mm Chamfer) already keeps many hidden-side
             contacts off the true surface (such grasps slip), and a wider clearance adds to it; on
@@ -110,7 +119,7 @@ class PlanConfig:
     sampling_attempts: int = 40
     duplicate_m: float = 0.01
     duplicate_deg: float = 15.0
-    refine_fields: tuple = (("grasp_clearance_m", 0.003),)
+    refine_fields: tuple = (("grasp_clearance_m", 0.003), ("squeeze_force_n", 8.0))
     partial_clearance_m: float = 0.0005
     completion_margin_m: float = 0.0
     completion_margin_reach_m: float = 0.02
@@ -259,16 +268,16 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     lap("input", t0)
 
     t0 = time.perf_counter()
-    from optigrasp.views import SINGLE_VIEW_THRESHOLD, single_view_score
+    from optigrasp.views import SINGLE_VIEW_THRESHOLD, camera_view_score
 
-    score, _ = single_view_score(points)
+    score = camera_view_score(points)
     single = score >= SINGLE_VIEW_THRESHOLD
     decided = view if view != "auto" else ("partial" if single else "complete")
     completed = decided == "partial" and completion != "none"
-    view_info = {"asked": view, "decided": decided, "single_view_score": score, "completed": completed,
+    view_info = {"asked": view, "decided": decided, "camera_view_score": score, "completed": completed,
                  "completion": completion if decided == "partial" else None}
     lap("view", t0)
-    say(f"view: {decided} ({100 * score:.0f} % visible from one viewpoint)")
+    say(f"view: {decided} ({100 * score:.0f} % visible from the camera's side)")
 
     t0 = time.perf_counter()
     planned_on = points

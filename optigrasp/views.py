@@ -16,9 +16,9 @@ import numpy as np
 
 from optigrasp.errors import InvalidConfig, InvalidMesh
 
-__all__ = ["CameraConfig", "PartialView", "partial_view", "single_view_score", "SINGLE_VIEW_THRESHOLD"]
+__all__ = ["CameraConfig", "PartialView", "partial_view", "camera_view_score", "single_view_score", "SINGLE_VIEW_THRESHOLD"]
 
-SINGLE_VIEW_THRESHOLD = 0.75  # a cloud of which more is visible from one viewpoint is taken for a single view
+SINGLE_VIEW_THRESHOLD = 0.75  # a cloud of which more is visible from the camera's side is taken for a single view
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,31 +139,59 @@ def _fibonacci_directions(n: int) -> np.ndarray:
     return np.stack([np.cos(azimuth) * np.sin(polar), np.sin(azimuth) * np.sin(polar), np.cos(polar)], axis=1)
 
 
-def single_view_score(points, n_directions: int = 32, max_points: int = 1024) -> tuple[float, np.ndarray]:
-    """(largest share of the points visible from one viewpoint, the direction of that viewpoint).
-
-    Visibility by hidden point removal (Katz, Tal and Basri 2007: spherical flipping about the
-    viewpoint, then the convex hull) from ``n_directions`` viewpoints around the cloud, four
-    radii out. A single depth view is nearly all visible from its camera (measured on views of
-    the validation objects: 0.73–1.0, median 0.99); a complete surface shows about half of
-    itself to any viewpoint (0.42–0.57, one thin-walled bowl 0.90). Every ``len/max_points``-th
-    point is used, so the score does not depend on a random draw.
-    """
+def _visible_share(q: np.ndarray, reach: float, direction: np.ndarray) -> float:
+    """Share of the centred points ``q`` visible from ``4 reach`` along ``direction``: hidden point
+    removal (Katz, Tal and Basri 2007: spherical flipping about the viewpoint, then the convex
+    hull; scipy's Qhull)."""
     from scipy.spatial import ConvexHull
 
+    v = q - 4 * reach * direction
+    r = np.linalg.norm(v, axis=1)
+    radius = 10**2.5 * r.max()
+    flipped = v + 2 * (radius - r)[:, None] * v / r[:, None]
+    visible = np.unique(ConvexHull(np.vstack([flipped, np.zeros(3)])).vertices)
+    return float(np.count_nonzero(visible < len(q)) / len(q))
+
+
+def _centred_subset(points, max_points: int) -> tuple[np.ndarray, float]:
     p = np.asarray(points, dtype=float)
     p = p[:: max(1, int(np.ceil(len(p) / max_points)))]
     q = p - p.mean(axis=0)
-    reach = float(np.linalg.norm(q, axis=1).max())
+    return q, float(np.linalg.norm(q, axis=1).max())
+
+
+def camera_view_score(points, max_points: int = 1024) -> float:
+    """Share of the points visible from the camera's side: from a viewpoint on the −z axis, four
+    radii out (hidden point removal).
+
+    A single depth view given in its camera frame (z away from the camera, what completion
+    needs) is nearly all visible from there: 0.90–1.0 on one view of each validation object,
+    0.82 and above on 315 views of training objects. A complete surface in any frame shows about
+    half of itself: at most 0.64 on the validation objects; of 315 complete clouds of training
+    objects in random frames, 4 scored above 0.75, all thin-walled bowls whose opening happened
+    to face the camera side (a bowl's inside and outside are both seen from its opening).
+    :func:`single_view_score`'s best of 32 viewpoints finds that opening in every frame (bowls:
+    0.90–0.97). Every ``len/max_points``-th point is used, so the score does not depend on a
+    random draw.
+    """
+    q, reach = _centred_subset(points, max_points)
+    return _visible_share(q, reach, np.array([0.0, 0.0, -1.0]))
+
+
+def single_view_score(points, n_directions: int = 32, max_points: int = 1024) -> tuple[float, np.ndarray]:
+    """(largest share of the points visible from one viewpoint, the direction of that viewpoint),
+    of ``n_directions`` viewpoints around the cloud, four radii out (hidden point removal).
+
+    Unlike :func:`camera_view_score` it does not need the camera frame: a single depth view in
+    any frame is nearly all visible from its camera (measured on views of the validation objects:
+    0.73–1.0, median 0.99); a complete surface shows about half of itself to any viewpoint
+    (0.42–0.57), but a thin-walled bowl shows nearly all of itself to a viewpoint facing its
+    opening (0.90–0.97). Every ``len/max_points``-th point is used.
+    """
+    q, reach = _centred_subset(points, max_points)
     best, best_dir = 0.0, np.zeros(3)
     for d in _fibonacci_directions(n_directions):
-        v = q - 4 * reach * d
-        r = np.linalg.norm(v, axis=1)
-        radius = 10**2.5 * r.max()
-        flipped = v + 2 * (radius - r)[:, None] * v / r[:, None]
-        hull = ConvexHull(np.vstack([flipped, np.zeros(3)]))
-        visible = np.unique(hull.vertices)
-        share = float(np.count_nonzero(visible < len(p)) / len(p))
+        share = _visible_share(q, reach, d)
         if share > best:
             best, best_dir = share, d
     return best, best_dir

@@ -64,3 +64,22 @@ def test_bad_camera_config():
         CameraConfig(fovy_deg=0.0)
     with pytest.raises(InvalidConfig):
         CameraConfig(distance_m=(0.5, 0.2))
+
+
+def test_camera_view_score_tells_a_view_from_a_complete_thin_walled_bowl():
+    """A single view in its camera frame is nearly all visible from the camera's side; a complete
+    bowl is not, in frames where its opening faces away, though from its opening (the best of
+    many viewpoints) it is."""
+    from scipy.spatial.transform import Rotation
+
+    from optigrasp.objects import object_path
+    from optigrasp.views import SINGLE_VIEW_THRESHOLD, camera_view_score, single_view_score
+
+    bowl = trimesh.load(object_path("bowl_v00"), force="mesh")
+    surface = np.asarray(trimesh.sample.sample_surface(bowl, 2048, seed=0)[0])
+    frames = Rotation.random(8, random_state=3).as_matrix()
+    complete = [camera_view_score(surface @ R.T) for R in frames]
+    views = [partial_view(bowl, seed=s).points for s in range(4)]
+    assert min(camera_view_score(v) for v in views) > SINGLE_VIEW_THRESHOLD
+    assert np.median(complete) < 0.65 and sum(c > SINGLE_VIEW_THRESHOLD for c in complete) <= 2
+    assert single_view_score(surface)[0] > SINGLE_VIEW_THRESHOLD  # the direction-free score is fooled
