@@ -88,8 +88,10 @@ class PlanConfig:
             point — its surface is moved out along its normals by up to this much (in full at
             ``completion_margin_reach_m`` from the view's points and beyond, in proportion nearer;
             the view's own points stay), so the grasp keeps clear of what the view did not see.
-            0 (the default) leaves the completion as it is: see docs/completion.md for the
-            measurement.
+            Default 1.5 mm: with the 8 N squeeze, single views of the 65 validation objects held on
+            the true mesh 63.1 % of the time against 61.2 % at 0 (within 1 mm of it 92.7 % against
+            90.0 %; 3 mm: 60.8 %), of 32 training objects 69.5 % against 63.3 % (docs/completion.md).
+            0 leaves the completion as it is.
         completion_margin_reach_m: distance from the observed points at which the margin is whole.
         completion_checkpoint: a completion network's checkpoint (``completion="learned"``;
             default: the shipped one).
@@ -121,7 +123,7 @@ class PlanConfig:
     duplicate_deg: float = 15.0
     refine_fields: tuple = (("grasp_clearance_m", 0.003), ("squeeze_force_n", 8.0))
     partial_clearance_m: float = 0.0005
-    completion_margin_m: float = 0.0
+    completion_margin_m: float = 0.0015
     completion_margin_reach_m: float = 0.02
     completion_checkpoint: str | None = None
     verify_tolerance: float = 1.0
