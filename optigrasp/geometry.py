@@ -42,7 +42,7 @@ from optigrasp.contacts import farthest_point_sampling
 from optigrasp.convex import CoacdConfig, decompose
 from optigrasp.errors import InvalidConfig, InvalidMesh
 
-__all__ = ["ObjectGeometry", "ConvexPiece", "SurfaceQuery", "MassProperties", "CloudGeometryConfig", "load_mesh"]
+__all__ = ["ObjectGeometry", "ConvexPiece", "SurfaceQuery", "MassProperties", "CloudGeometryConfig", "cloud_normals", "load_mesh"]
 
 log = logging.getLogger(__name__)
 _SIGN_NEIGHBOURS = 8
@@ -242,57 +242,7 @@ class ObjectGeometry:
         neighbours, oriented out of the solid (toward ``viewpoint`` for a single view when given).
         """
         config = config or CloudGeometryConfig()
-        timings = {}
-        t0 = time.perf_counter()
-        cloud = PointCloud(points)
-        world_pts = cloud.points
-        # Work in the cloud's principal frame (axes signed by the third moment), so that a
-        # rigidly moved cloud gets the same voxels, clusters and pieces, moved.
-        frame = principal_frame(world_pts)
-        axes, centre = frame[:3, :3], frame[:3, 3]
-        # rounded to 1 nm so that float noise of the rotation cannot change a later decision
-        pts = np.round((world_pts - centre) @ axes, 9)
-        extent = float((pts.max(0) - pts.min(0)).max())
-        if config.voxel_pitch_m is None:
-            # The shell of occupied voxels must close after one dilation: the pitch follows the
-            # gaps between neighbouring points (90th percentile), at least extent / 40.
-            nn, _ = cKDTree(pts).query(pts, k=2)
-            pitch = max(extent / 40.0, 1.2 * float(np.percentile(nn[:, 1], 90)), 0.0025)
-        else:
-            pitch = config.voxel_pitch_m
-        origin = pts.min(0) - 2.5 * pitch  # the extreme points sit mid-voxel, not on a boundary
-        idx = np.floor((pts - origin) / pitch).astype(int)
-        shape = idx.max(0) + 4
-        occ = np.zeros(shape, dtype=bool)
-        occ[tuple(idx.T)] = True
-        closed = ndimage.binary_dilation(occ, iterations=1)
-        filled = ndimage.binary_fill_holes(closed)
-        solid = ndimage.binary_erosion(filled, iterations=1) | occ
-        timings["solid"] = time.perf_counter() - t0
-
-        t0 = time.perf_counter()
-        k = min(config.normal_neighbours, len(pts) - 1)
-        _, nbr = cKDTree(pts).query(pts, k=k + 1)
-        nb = pts[nbr] - pts[nbr].mean(axis=1, keepdims=True)
-        cov = np.einsum("nki,nkj->nij", nb, nb)
-        _, vecs = np.linalg.eigh(cov)
-        normals = vecs[:, :, 0]
-        if viewpoint is not None:
-            view = (np.asarray(viewpoint, dtype=float) - centre) @ axes
-            flip = np.einsum("ij,ij->i", normals, view - pts) < 0
-        else:
-            soft = ndimage.uniform_filter(solid.astype(float), size=3)
-            step = 1.5 * pitch
-
-            def occupancy(q):
-                c = (q - origin) / pitch - 0.5
-                return ndimage.map_coordinates(soft, c.T, order=1, mode="constant")
-
-            out_plus, out_minus = occupancy(pts + step * normals), occupancy(pts - step * normals)
-            undecided = np.abs(out_plus - out_minus) < 1e-3
-            flip = np.where(undecided, np.einsum("ij,ij->i", normals, pts) < 0, out_plus > out_minus)
-        normals[flip] *= -1
-        timings["normals"] = time.perf_counter() - t0
+        world_pts, axes, centre, pts, pitch, origin, solid, normals, timings = _cloud_solid_and_normals(points, viewpoint, config)
 
         t0 = time.perf_counter()
         centres = origin + (np.argwhere(solid) + 0.5) * pitch
@@ -463,3 +413,69 @@ class ObjectGeometry:
         if hasattr(self, "voxel_pitch"):
             g.voxel_pitch = self.voxel_pitch
         return g
+
+
+def _cloud_solid_and_normals(points, viewpoint, config: CloudGeometryConfig):
+    """The first two steps of :meth:`ObjectGeometry.from_cloud`: the validated points, the cloud's
+    principal frame (axes, centre), the points in it, the voxel pitch and origin, the solid, the
+    oriented normals (principal frame) and the timings."""
+    timings = {}
+    t0 = time.perf_counter()
+    cloud = PointCloud(points)
+    world_pts = cloud.points
+    # Work in the cloud's principal frame (axes signed by the third moment), so that a
+    # rigidly moved cloud gets the same voxels, clusters and pieces, moved.
+    frame = principal_frame(world_pts)
+    axes, centre = frame[:3, :3], frame[:3, 3]
+    # rounded to 1 nm so that float noise of the rotation cannot change a later decision
+    pts = np.round((world_pts - centre) @ axes, 9)
+    extent = float((pts.max(0) - pts.min(0)).max())
+    if config.voxel_pitch_m is None:
+        # The shell of occupied voxels must close after one dilation: the pitch follows the
+        # gaps between neighbouring points (90th percentile), at least extent / 40.
+        nn, _ = cKDTree(pts).query(pts, k=2)
+        pitch = max(extent / 40.0, 1.2 * float(np.percentile(nn[:, 1], 90)), 0.0025)
+    else:
+        pitch = config.voxel_pitch_m
+    origin = pts.min(0) - 2.5 * pitch  # the extreme points sit mid-voxel, not on a boundary
+    idx = np.floor((pts - origin) / pitch).astype(int)
+    shape = idx.max(0) + 4
+    occ = np.zeros(shape, dtype=bool)
+    occ[tuple(idx.T)] = True
+    closed = ndimage.binary_dilation(occ, iterations=1)
+    filled = ndimage.binary_fill_holes(closed)
+    solid = ndimage.binary_erosion(filled, iterations=1) | occ
+    timings["solid"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    k = min(config.normal_neighbours, len(pts) - 1)
+    _, nbr = cKDTree(pts).query(pts, k=k + 1)
+    nb = pts[nbr] - pts[nbr].mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", nb, nb)
+    _, vecs = np.linalg.eigh(cov)
+    normals = vecs[:, :, 0]
+    if viewpoint is not None:
+        view = (np.asarray(viewpoint, dtype=float) - centre) @ axes
+        flip = np.einsum("ij,ij->i", normals, view - pts) < 0
+    else:
+        soft = ndimage.uniform_filter(solid.astype(float), size=3)
+        step = 1.5 * pitch
+
+        def occupancy(q):
+            c = (q - origin) / pitch - 0.5
+            return ndimage.map_coordinates(soft, c.T, order=1, mode="constant")
+
+        out_plus, out_minus = occupancy(pts + step * normals), occupancy(pts - step * normals)
+        undecided = np.abs(out_plus - out_minus) < 1e-3
+        flip = np.where(undecided, np.einsum("ij,ij->i", normals, pts) < 0, out_plus > out_minus)
+    normals[flip] *= -1
+    timings["normals"] = time.perf_counter() - t0
+    return world_pts, axes, centre, pts, pitch, origin, solid, normals, timings
+
+
+def cloud_normals(points, viewpoint=None, config: CloudGeometryConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(points, outward unit normals) of a cloud, exactly as :meth:`ObjectGeometry.from_cloud`
+    gives them as ``surface_points`` and ``surface_normals``, without building its convex pieces
+    (the costlier half)."""
+    world_pts, axes, _, _, _, _, _, normals, _ = _cloud_solid_and_normals(points, viewpoint, config or CloudGeometryConfig())
+    return world_pts, normals @ axes.T

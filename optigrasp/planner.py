@@ -209,12 +209,11 @@ def _distinct(order: np.ndarray, wrist_pos: np.ndarray, wrist_quat: np.ndarray, 
     return kept
 
 
-def widen_uncertain(geometry, observed: np.ndarray, margin_m: float, reach_m: float) -> np.ndarray:
-    """The surface points of ``geometry`` (a completed view), each moved out along its normal by
+def widen_uncertain(pts: np.ndarray, normals: np.ndarray, observed: np.ndarray, margin_m: float, reach_m: float) -> np.ndarray:
+    """The points ``pts`` of a completed view, each moved out along its outward unit normal by
     ``margin_m`` × min(1, distance to the nearest ``observed`` point / ``reach_m``)."""
     from scipy.spatial import cKDTree
 
-    pts, normals = geometry.surface_points, geometry.surface_normals
     share = np.minimum(1.0, cKDTree(observed).query(pts)[0] / reach_m)
     return pts + (margin_m * share)[:, None] * normals
 
@@ -292,12 +291,11 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     lap("completion", t0)
 
     t0 = time.perf_counter()
-    from optigrasp.geometry import ObjectGeometry
+    from optigrasp.geometry import ObjectGeometry, cloud_normals
 
+    if completed and config.completion_margin_m > 0:  # normals only: the geometry is built once, widened
+        planned_on = widen_uncertain(*cloud_normals(planned_on), points, config.completion_margin_m, config.completion_margin_reach_m)
     geometry = ObjectGeometry.from_cloud(planned_on)
-    if completed and config.completion_margin_m > 0:
-        planned_on = widen_uncertain(geometry, points, config.completion_margin_m, config.completion_margin_reach_m)
-        geometry = ObjectGeometry.from_cloud(planned_on)
     lap("geometry", t0)
     say(f"geometry: {len(geometry.pieces)} convex pieces")
 

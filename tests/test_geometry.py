@@ -171,6 +171,13 @@ def test_cloud_normals_point_out_of_the_solid(rng):
     c = ObjectGeometry.from_cloud(g.sample(2048))
     radial = c.surface_points / np.linalg.norm(c.surface_points, axis=1, keepdims=True)
     assert np.all(np.einsum("ij,ij->i", c.surface_normals, radial) > 0.9)
+    # cloud_normals gives the same points and normals without the convex pieces (duplicates dropped too)
+    from optigrasp.geometry import cloud_normals
+
+    cloud = g.sample(2048)
+    pts, normals = cloud_normals(np.concatenate([cloud, cloud[:10]]))
+    np.testing.assert_array_equal(pts, c.surface_points)
+    np.testing.assert_array_equal(normals, c.surface_normals)
 
 
 def test_moved_cloud_gives_moved_geometry(rng):

@@ -158,7 +158,7 @@ def test_the_completion_margin_moves_only_what_the_view_did_not_see():
     view = partial_view(trimesh.load(object_path("box_v00"), force="mesh"), seed=1)
     planned_on = np.concatenate([view.points, complete_cloud(view.points)])
     geometry = ObjectGeometry.from_cloud(planned_on)
-    widened = widen_uncertain(geometry, view.points, 0.003, 0.02)
+    widened = widen_uncertain(geometry.surface_points, geometry.surface_normals, view.points, 0.003, 0.02)
     moved = np.linalg.norm(widened - geometry.surface_points, axis=1)
     far = cKDTree(view.points).query(geometry.surface_points)[0]
     assert np.all(moved <= 0.003 + 1e-12) and np.all(moved[far == 0] == 0)
