@@ -19,7 +19,7 @@ from optigrasp.dataset import write_json_atomic
 from optigrasp.errors import InvalidCheckpoint, InvalidConfig
 from optigrasp.grasps import atomic_write
 
-__all__ = ["save_checkpoint", "load_checkpoint", "shipped_checkpoint", "atomic_torch_save", "claim_run", "TrainingState"]
+__all__ = ["save_checkpoint", "load_checkpoint", "load_init", "shipped_checkpoint", "atomic_torch_save", "claim_run", "TrainingState"]
 
 
 def atomic_torch_save(obj, path) -> pathlib.Path:
@@ -65,6 +65,16 @@ def load_checkpoint(path, kind: str, hand=None) -> tuple[dict, dict]:
     if not isinstance(state, dict):
         raise InvalidCheckpoint(f"{path}: not a state dict")
     return state, sidecar
+
+
+def load_init(model: torch.nn.Module, path, kind: str, config: dict, hand=None, ignore: tuple[str, ...] = ()) -> None:
+    """Load into ``model`` the weights of the ``kind`` checkpoint at ``path`` (fine-tuning), whose
+    sidecar config must equal ``config`` but for the keys in ``ignore``; InvalidConfig if it does not."""
+    state, side = load_checkpoint(path, kind, hand)
+    sizes = lambda c: {k: v for k, v in (c or {}).items() if k not in ignore}  # noqa: E731
+    if sizes(side.get("config")) != sizes(config):
+        raise InvalidConfig(f"{path}: a model of other sizes ({sizes(side.get('config'))}) cannot start this run ({sizes(config)})")
+    model.load_state_dict(state)
 
 
 def shipped_checkpoint(kind: str, hand_name: str) -> pathlib.Path:

@@ -216,12 +216,9 @@ def train_completion(out_dir, objects: list[str], config: CompletionConfig | Non
     torch.manual_seed(train.seed)
     net = CompletionNet(config)
     if init is not None:
-        from optigrasp.prior.checkpoint import load_checkpoint
+        from optigrasp.prior.checkpoint import load_init
 
-        weights, side = load_checkpoint(init, KIND)
-        if side.get("config") != config.to_dict():
-            raise InvalidConfig(f"{init}: a network of other sizes ({side.get('config')}) cannot start this run ({config.to_dict()})")
-        net.load_state_dict(weights)
+        load_init(net, init, KIND, config.to_dict())
     opt = torch.optim.Adam(net.parameters(), lr=train.lr)
     steps = int(np.ceil(len(train_pairs) / train.batch_size))
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=train.epochs * steps, eta_min=train.lr / 20)

@@ -187,13 +187,9 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
     torch.manual_seed(train.seed)
     model = GraspCVAE(config, codec.size)
     if init is not None:
-        from optigrasp.prior.checkpoint import load_checkpoint
+        from optigrasp.prior.checkpoint import load_init
 
-        state, side = load_checkpoint(init, KIND, hand)
-        sizes = lambda c: {k: v for k, v in c.items() if k != "weights"}  # noqa: E731
-        if sizes(side["config"]) != sizes(config.to_dict()):
-            raise InvalidConfig(f"{init}: a model of other sizes ({sizes(side['config'])}) cannot start this run ({sizes(config.to_dict())})")
-        model.load_state_dict(state)
+        load_init(model, init, KIND, config.to_dict(), hand, ignore=("weights",))  # loss weights may change
     opt = torch.optim.Adam(model.parameters(), lr=train.lr)
     steps_per_epoch = int(np.ceil(len(train_set) / train.batch_size))
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=train.epochs * steps_per_epoch, eta_min=train.lr / 20)
