@@ -226,7 +226,7 @@ def generate_shard(sampler: GraspSampler, judge: Judge, seed: np.random.SeedSequ
         g = GraspSet.from_grasps(hand, t, q, joints)
         if judge.self_penetration(t, q, joints) > sampler.config.max_self_penetration_m:
             continue  # fingers inside one another: no grasp, whatever the simulation says
-        if judge.simulate(g, 0)["success"]:
+        if judge.simulate(g, 0, measure=False)["success"]:
             accepted.append(g)
             taxes.append(tax)
     grasps = GraspSet.concatenate(accepted) if accepted else GraspSet.from_grasps(hand, np.zeros((0, 3)), np.zeros((0, 4)), np.zeros((0, hand.n_joints)))

@@ -330,7 +330,7 @@ class Judge:
         hh = s.hand_hand_min_distance()
         return min(ho, hh) < -self.config.max_initial_penetration_m
 
-    def _fc_test(self, grasps: GraspSet, i: int) -> tuple[bool, float, float]:
+    def _fc_test(self, grasps: GraspSet, i: int, measure: bool = True) -> tuple[bool, float, float]:
         s, cfg = self.scene, self.config
         mass = float(s.model.body_mass[s.object_body])
         initial = np.array([0, 0, 0, 1.0, 0, 0, 0])
@@ -341,7 +341,8 @@ class Judge:
         # positions, velocities, warm start, controls, mocap, applied forces) is restored before
         # each push, which gives the replay's result bit for bit at a sixth of the approach cost.
         self._approach(grasps, i)
-        self._squeezed()
+        if measure:
+            self._squeezed()
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         approached = np.empty(mujoco.mj_stateSize(s.model, spec))
         mujoco.mj_getState(s.model, s.data, approached, spec)
@@ -379,11 +380,12 @@ class Judge:
         R = Rotation.from_quat(wxyz_to_xyzw(root_quat)).as_matrix()
         return np.concatenate([R.T @ (obj[:3] - root_pos), quat_multiply(inv, obj[3:])])
 
-    def _seed_test(self, grasps: GraspSet, i: int) -> tuple[bool, float, float]:
+    def _seed_test(self, grasps: GraspSet, i: int, measure: bool = True) -> tuple[bool, float, float]:
         s, cfg = self.scene, self.config
         self._set_gravity(False)
         self._approach(grasps, i)
-        self._squeezed()
+        if measure:
+            self._squeezed()
         before = self._object_in_hand()
 
         def holding() -> tuple[bool, float, float]:
@@ -504,15 +506,17 @@ class Judge:
 
     # ------------------------------------------------------------------ entry
 
-    def simulate(self, grasps: GraspSet, i: int) -> dict:
+    def simulate(self, grasps: GraspSet, i: int, measure: bool = True) -> dict:
         """The verdict of grasp ``i`` alone: initial penetration check, then the setting's test
-        (with ε and the links in contact at the squeezed posture it reached; NaN if not simulated)."""
+        (with ε and the links in contact at the squeezed posture it reached; NaN if not simulated,
+        or with ``measure`` False: the verdict alone, which these figures leave unchanged, in about
+        a fifth less time, ε's linear program being the costly part)."""
         unmeasured = {"object_translation_m": np.nan, "object_rotation_deg": np.nan, "epsilon_squeezed": np.nan, "contact_count_squeezed": np.nan}
         self._at_squeeze = {k: unmeasured[k] for k in ("epsilon_squeezed", "contact_count_squeezed")}
         if self._initial_penetration(grasps, i):
             return {"success": False, "failure": "initial_penetration", **unmeasured}
         try:
-            ok, dt, da = (self._fc_test if self.config.setting == "fc" else self._seed_test)(grasps, i)
+            ok, dt, da = (self._fc_test if self.config.setting == "fc" else self._seed_test)(grasps, i, measure)
         except _Unstable:
             return {"success": False, "failure": "unstable", **unmeasured}
         finally:
@@ -531,14 +535,15 @@ class Judge:
 
     def rows(self, grasps: GraspSet, indices=None, progress: bool = False, metrics: bool = True) -> list[dict]:
         """One row per grasp of ``indices`` (all by default): :meth:`judge_one`, or
-        :meth:`simulate` alone without ``metrics``."""
+        :meth:`simulate`'s verdict alone (``measure`` off) without ``metrics``."""
         indices = range(len(grasps)) if indices is None else indices
         if progress:
             from tqdm import tqdm
 
             indices = tqdm(indices, desc="judging", unit="grasp")
-        run = self.judge_one if metrics else self.simulate
-        return [run(grasps, i) for i in indices]
+        if metrics:
+            return [self.judge_one(grasps, i) for i in indices]
+        return [self.simulate(grasps, i, measure=False) for i in indices]
 
     def __call__(self, grasps: GraspSet, indices=None, progress: bool = False) -> JudgeResult:
         _check(self.hand, grasps)
@@ -623,7 +628,8 @@ def judge(hand, obj, grasps: GraspSet, config: JudgeConfig | None = None, worker
 
 def verdicts(hand, obj, grasps: GraspSet, config: JudgeConfig | None = None, workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """(success, failure reason) of each grasp: :func:`judge`'s verdicts without its static
-    metrics (penetration, ε, volumes), which cost about a sixth of a judged grasp's time."""
+    metrics (penetration, ε, volumes), which cost about a sixth of a judged grasp's time, and
+    without ε at the squeezed posture (about a fifth of what remains)."""
     config = config or JudgeConfig()
     _check(hand, grasps, workers)
     rows = _rows(hand, obj, grasps, config, workers, False, metrics=False)
