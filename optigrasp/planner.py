@@ -63,6 +63,13 @@ class PlanConfig:
 
     Attributes:
         candidates: prior samples drawn per grasp asked for.
+        extra_rounds: how many times more candidates are drawn (``candidates`` per grasp asked
+            for again, with seeds derived from the plan's) when those drawn are used up with
+            fewer distinct verified grasps than asked for (with ``verify``). Default 2: on complete
+            clouds of the 65 validation objects (4 grasps each, judged on the true mesh) the
+            returned grasps were verified 97.3 % of the time against 89.6 % without, and held on
+            the true mesh 90.8 % of the time against 86.5 % (an unverified grasp held only one
+            time in four), for about 15 % more time (docs/planner.md).
         sampling_attempts: annotation attempts per grasp asked for (``prior="sampling"``).
         duplicate_m, duplicate_deg: a grasp whose wrist is within both of a better one's is a duplicate.
         refine_fields: RefineConfig fields over the hand's defaults (``RefineConfig.for_hand``),
@@ -118,6 +125,7 @@ class PlanConfig:
     """
 
     candidates: int = 4
+    extra_rounds: int = 2
     sampling_attempts: int = 40
     duplicate_m: float = 0.01
     duplicate_deg: float = 15.0
@@ -137,6 +145,8 @@ class PlanConfig:
     def __post_init__(self):
         for name in ("candidates", "sampling_attempts"):
             check_count(name, getattr(self, name))
+        if not (isinstance(self.extra_rounds, int) and 0 <= self.extra_rounds <= 10):
+            raise InvalidConfig(f"extra_rounds must be an integer in [0, 10]; got {self.extra_rounds!r}")
         if not (self.duplicate_m >= 0 and self.duplicate_deg >= 0):
             raise InvalidConfig("duplicate_m and duplicate_deg must be >= 0")
         if not self.partial_clearance_m >= 0:
@@ -305,11 +315,17 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         from optigrasp.prior.sampler import GraspPrior, shipped_prior
 
         model = shipped_prior(hand) if config.prior_checkpoint is None else GraspPrior.load(hand, config.prior_checkpoint)
-        candidates = model.sample(planned_on, n_candidates, seed=seed)
-    else:
+
+    def draw(round_: int):
+        # round 0 draws with the seed itself, later rounds with seeds derived from it
+        round_seed = int(seed) if round_ == 0 else int(np.random.SeedSequence([int(seed), round_]).generate_state(1)[0])
+        if prior == "cvae":
+            return model.sample(planned_on, n_candidates, seed=round_seed)
         from optigrasp.evaluation.datagen import sample_grasps
 
-        candidates, _ = sample_grasps(hand, geometry, n_candidates, config.sampling_attempts * int(num_grasps), seed=seed)
+        return sample_grasps(hand, geometry, n_candidates, config.sampling_attempts * int(num_grasps), seed=round_seed)[0]
+
+    candidates, rounds = draw(0), 0
     lap("prior", t0)
     say(f"prior: {len(candidates)} candidates ({prior})")
 
@@ -332,9 +348,21 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     chunks, done, verified, all_grasps = [], 0, 0, None
     rows = {"status": [], "grip": [], "passed": [], "refined_ok": []}
     iterations = []
-    while done < len(candidates):
+    while True:
         if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s and chunks:
             break
+        if done >= len(candidates):
+            # the candidates are used up short of num_grasps distinct verified grasps: draw more
+            if verify != "mujoco" or rounds >= config.extra_rounds:
+                break
+            rounds += 1
+            t0 = time.perf_counter()
+            more = draw(rounds)
+            lap("prior", t0)
+            if len(more) == 0:
+                continue
+            candidates = GraspSet.concatenate([candidates, more], meta=candidates.meta)
+            say(f"prior: {len(more)} more candidates (round {rounds + 1})")
         # the first chunk holds num_grasps candidates; later ones what the shortfall needs at the
         # share of candidates verified so far (at least a quarter), so no more are refined and
         # replayed than the grasps still missing call for
@@ -402,7 +430,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         "producer": "plan_grasp", "hand": hand.name, "seed": int(seed), "num_grasps": int(num_grasps),
         "prior": prior, "refine": refine, "completion": view_info["completion"], "verify": verify, "workers": int(workers), "time_budget_s": time_budget_s,
         "view": view_info, "config": dataclasses.asdict(config), "seconds": {**seconds, "total": total},
-        "candidates": int(len(candidates)), "candidates_processed": int(done), "verified_distinct": int(verified),
+        "candidates": int(len(candidates)), "prior_rounds": rounds + 1, "candidates_processed": int(done), "verified_distinct": int(verified),
         "ipopt_iterations_mean": float(np.mean(iterations)) if iterations else None,
         "cloud_points": int(len(points)), "provenance": provenance(),
     }

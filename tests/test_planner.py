@@ -91,6 +91,19 @@ def test_verification_allows_the_share_of_the_judges_limits_asked_for(box_cloud)
         optigrasp.PlanConfig(verify_fields=(("friction_coefficient", 0.5),))
 
 
+def test_more_candidates_are_drawn_while_too_few_are_verified(box_cloud):
+    """``extra_rounds``: when every candidate is used up short of the grasps asked for, more are
+    drawn (with seeds derived from the plan's), at most that many times."""
+    strict = dict(candidates=1, verify_tolerance=0.001)  # nothing holds that still
+    once = optigrasp.plan_grasp(box_cloud, num_grasps=2, refine="none", seed=3, config=optigrasp.PlanConfig(extra_rounds=0, **strict))
+    assert once.meta["candidates_processed"] == 2 and once.meta["prior_rounds"] == 1
+    more = optigrasp.plan_grasp(box_cloud, num_grasps=2, refine="none", seed=3, config=optigrasp.PlanConfig(extra_rounds=2, **strict))
+    assert more.meta["candidates_processed"] == 6 and more.meta["prior_rounds"] == 3
+    assert "verified" not in set(more.status)
+    with pytest.raises(InvalidConfig, match="extra_rounds"):
+        optigrasp.PlanConfig(extra_rounds=-1)
+
+
 def test_same_seed_same_grasps(box_cloud):
     a = optigrasp.plan_grasp(box_cloud, num_grasps=2, verify=None, seed=5)
     b = optigrasp.plan_grasp(box_cloud, num_grasps=2, verify=None, seed=5)
