@@ -25,16 +25,18 @@ The stages, each timed (``grasps.meta["seconds"]``):
 7. **verify**: each refined grasp replayed in MuJoCo against the cloud's geometry
    (``verify="mujoco"``, the fc protocol), or not (``verify=None``).
 
-Candidates go through refine and verify in chunks (the first of ``num_grasps``, later ones sized
-by the grasps still missing and the share verified so far), until ``num_grasps`` distinct grasps are verified, the candidates run out, or ``time_budget_s``
-has passed (the chunk under way finishes). The grasps returned are ranked: verified first, then
-refinement status ok, then by grip residual (``score`` = −grip residual); a grasp whose wrist
-lies within ``duplicate_m`` and ``duplicate_deg`` of a better one is dropped. Status of each:
-``verified`` (passed the judge), ``failed_<reason>`` (the judge's reason: ``dropped``,
-``initial_penetration``, ``unstable``), or the refinement's status (``penetration``,
+Candidates are refined one at a time, in order, and each one the refinement calls ok is
+replayed, until ``num_grasps`` distinct grasps are verified, the candidates run out (after
+``extra_rounds`` more draws from the prior), or ``time_budget_s`` has passed (the candidates under
+way finish; the first always runs). With ``workers`` > 1 a pool of processes works on the next
+candidates while the results are read in order, so the plan stops at the same candidate and
+returns the same grasps as with one. The grasps returned are ranked:
+verified first, then refinement status ok, then by grip residual (``score`` = −grip residual); a
+grasp whose wrist lies within ``duplicate_m`` and ``duplicate_deg`` of a better one is dropped.
+Status of each: ``verified`` (passed the judge), ``failed_<reason>`` (the judge's reason:
+``dropped``, ``initial_penetration``, ``unstable``), or the refinement's status (``penetration``,
 ``no_contact``, ``solver_failed``: such grasps are not replayed, as they rank below every ok
-one; without verification also ``ok``, ``learned`` after the learned steps alone, ``unrefined``
-with no refinement).
+one; ``ok`` when not verified; ``learned`` after the learned steps alone, ``unrefined`` with no refinement).
 """
 
 from __future__ import annotations
@@ -207,15 +209,20 @@ def _angle_deg(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
     return np.degrees(2 * np.arccos(np.clip(np.abs(qb @ qa), 0.0, 1.0)))
 
 
-def _distinct(order: np.ndarray, wrist_pos: np.ndarray, wrist_quat: np.ndarray, config: PlanConfig) -> list[int]:
+def _duplicates(i: int, others: np.ndarray, grasps, config: PlanConfig) -> bool:
+    """Whether grasp ``i``'s wrist lies within both duplicate limits of one of ``others``'."""
+    if not len(others):
+        return False
+    close = np.linalg.norm(grasps.wrist_pos[others] - grasps.wrist_pos[i], axis=1) <= config.duplicate_m
+    return bool((close & (_angle_deg(grasps.wrist_quat[i], grasps.wrist_quat[others]) <= config.duplicate_deg)).any())
+
+
+def _distinct(order, grasps, config: PlanConfig) -> list[int]:
+    """The grasps of ``order`` that no earlier one of them duplicates, in order."""
     kept: list[int] = []
     for i in order:
-        if kept:
-            close = np.linalg.norm(wrist_pos[kept] - wrist_pos[i], axis=1) <= config.duplicate_m
-            same = close & (_angle_deg(wrist_quat[i], wrist_quat[kept]) <= config.duplicate_deg)
-            if same.any():
-                continue
-        kept.append(int(i))
+        if not _duplicates(i, np.array(kept, dtype=int), grasps, config):
+            kept.append(int(i))
     return kept
 
 
@@ -226,6 +233,87 @@ def widen_uncertain(pts: np.ndarray, normals: np.ndarray, observed: np.ndarray, 
 
     share = np.minimum(1.0, cKDTree(observed).query(pts)[0] / reach_m)
     return pts + (margin_m * share)[:, None] * normals
+
+
+_STAGES: dict = {}  # what forked workers inherit: the plan's _Stages
+
+
+def _stage_worker(grasp):
+    return _STAGES["stages"].run(grasp)
+
+
+class _Stages:
+    """The NLP (``nlp``, a Refiner, or None) and verification (``judge``, a Judge, or None) of
+    candidates, one at a time, in order: refined, then replayed if the refinement calls it ok.
+
+    With ``workers`` > 1 a pool of forked processes (one for the whole plan) takes the next
+    candidates while the caller reads the results in order; :meth:`results` yields them as
+    :meth:`run` would here, so the caller stops at the same candidate and the plan does not
+    depend on ``workers`` (candidates started beyond it are dropped). ``refine()`` and
+    ``verdicts()`` fork a pool per call and split a chunk evenly; per chunk and stage that cost
+    most of what the second core gave.
+    """
+
+    def __init__(self, hand, nlp, judge, label: str, workers: int):
+        self.hand, self.nlp, self.judge, self.label, self.workers = hand, nlp, judge, label, int(workers)
+        self._pool = None
+
+    def run(self, grasp):
+        """(grasp, refinement status, grip residual, IPOPT iterations, passed, shown status,
+        refinement seconds, verification seconds) of a one-grasp set, in this process."""
+        t0 = time.perf_counter()
+        if self.nlp is not None:
+            result = self.nlp(grasp)
+            grasp, status, grip, its = result.grasps, str(result.status[0]), float(result.grip_residual[0]), int(result.inner_iterations[0])
+        else:
+            status, grip, its = self.label, float("nan"), None
+        t1 = time.perf_counter()
+        passed, shown = False, status
+        # only grasps the refinement calls ok are replayed: the others (penetrating, in touch with
+        # nothing, unsolved) rank below every ok grasp whatever the judge would say
+        if self.judge is not None and status in ("ok", "learned", "unrefined"):
+            row = self.judge.rows(grasp, metrics=False)[0]
+            passed, shown = bool(row["success"]), "verified" if row["success"] else f"failed_{row['failure']}"
+        return grasp, status, grip, its, passed, shown, t1 - t0, time.perf_counter() - t1
+
+    def results(self, next_grasp):
+        """The results of :meth:`run` on the one-grasp sets ``next_grasp()`` gives (None: no
+        more), in order, while the caller asks for them."""
+        from optigrasp.checks import check_grasps
+
+        if self.workers <= 1:
+            while (grasp := next_grasp()) is not None:
+                check_grasps(self.hand, grasp)
+                yield self.run(grasp)
+            return
+        import collections
+        import multiprocessing
+
+        from optigrasp.checks import worker_ignores_interrupt
+
+        if self._pool is None:
+            _STAGES["stages"] = self
+            self._pool = multiprocessing.get_context("fork").Pool(self.workers, initializer=worker_ignores_interrupt)
+        started, more = collections.deque(), True
+        while True:
+            # two per worker under way, so that none waits while the caller reads
+            while more and len(started) < 2 * self.workers:
+                grasp = next_grasp()
+                if grasp is None:
+                    more = False
+                    break
+                check_grasps(self.hand, grasp)
+                started.append(self._pool.apply_async(_stage_worker, (grasp,)))
+            if not started:
+                return
+            yield started.popleft().get()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None
+        _STAGES.clear()
 
 
 def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto", completion: str = "learned", prior: str = "cvae",
@@ -245,7 +333,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         refine: ``nlp``, ``learned``, ``learned+nlp`` or ``none``.
         verify: ``mujoco`` or None.
         seed: the one source of randomness (prior samples, sampler, mesh-file samples).
-        time_budget_s: stop starting new chunks after this many seconds (None: no limit).
+        time_budget_s: start no new candidate after this many seconds (None: no limit).
         workers: processes for refinement and verification.
         config: :class:`PlanConfig`.
         progress: a callable taking one line of text per stage (e.g. ``print`` to stderr), or None.
@@ -335,88 +423,88 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         from optigrasp.prior.refine_net import LearnedRefiner, shipped_refiner
 
         refiner = shipped_refiner(hand) if config.refine_checkpoint is None else LearnedRefiner.load(hand, config.refine_checkpoint)
+    nlp = judge = None
     if refine.endswith("nlp"):
         from optigrasp.solvers.config import RefineConfig
-        from optigrasp.solvers.refine import refine as run_refine
+        from optigrasp.solvers.refine import Refiner
 
         fields = dict(config.refine_fields)
         if completed:
             fields["grasp_clearance_m"] = config.partial_clearance_m
-        refine_config = RefineConfig.for_hand(hand, fields)
+        nlp = Refiner(hand, geometry, RefineConfig.for_hand(hand, fields))
     if verify == "mujoco":
-        judge_config = config.verification_judge_config()
-    chunks, done, verified, all_grasps = [], 0, 0, None
-    rows = {"status": [], "grip": [], "passed": [], "refined_ok": []}
-    iterations = []
-    while True:
-        if time_budget_s is not None and time.perf_counter() - t_start > time_budget_s and chunks:
-            break
-        if done >= len(candidates):
-            # the candidates are used up short of num_grasps distinct verified grasps: draw more
-            if verify != "mujoco" or rounds >= config.extra_rounds:
-                break
-            rounds += 1
-            t0 = time.perf_counter()
-            more = draw(rounds)
-            lap("prior", t0)
-            if len(more) == 0:
-                continue
-            candidates = GraspSet.concatenate([candidates, more], meta=candidates.meta)
-            say(f"prior: {len(more)} more candidates (round {rounds + 1})")
-        # the first chunk holds num_grasps candidates; later ones what the shortfall needs at the
-        # share of candidates verified so far (at least a quarter), so no more are refined and
-        # replayed than the grasps still missing call for
-        size = int(num_grasps)
-        if verify == "mujoco" and done:
-            share = max(0.25, verified / done)
-            size = int(np.ceil((int(num_grasps) - verified) / share))
-        chunk = candidates.subset(np.arange(done, min(len(candidates), done + max(1, size))))
-        done += len(chunk)
-        t0 = time.perf_counter()
-        if refine.startswith("learned"):
-            chunk = refiner.refine(geometry, chunk, steps=config.learned_steps)
-        if refine.endswith("nlp"):
-            result = run_refine(hand, geometry, chunk, refine_config, workers=workers)
-            grasps, status, grip = result.grasps, result.status.tolist(), result.grip_residual
-            iterations.extend(result.inner_iterations.tolist())
-        else:
-            label = "learned" if refine == "learned" else "unrefined"
-            grasps, status, grip = chunk, [label] * len(chunk), np.full(len(chunk), np.nan)
-        lap("refine", t0)
-        t0 = time.perf_counter()
-        if verify == "mujoco":
-            from optigrasp.evaluation.judge import verdicts
+        from optigrasp.evaluation.judge import Judge
 
-            # only grasps the refinement calls ok are replayed: the others (penetrating, in touch
-            # with nothing, unsolved) rank below every ok grasp whatever the judge would say
-            check = np.array([s in ("ok", "learned", "unrefined") for s in status])
-            passed, shown = [False] * len(grasps), list(status)
-            if check.any():
-                success, failure = verdicts(hand, geometry, grasps.subset(np.flatnonzero(check)), judge_config, workers=workers)
-                for i, ok, why in zip(np.flatnonzero(check), success.tolist(), failure.tolist()):
-                    passed[i], shown[i] = ok, "verified" if ok else f"failed_{why}"
-        else:
-            passed, shown = [False] * len(grasps), status
-        lap("verify", t0)
-        chunks.append(grasps)
-        rows["status"].extend(shown)
-        rows["grip"].extend(np.asarray(grip, dtype=float).tolist())
-        rows["passed"].extend(passed)
-        rows["refined_ok"].extend([s == "ok" for s in status])
-        all_grasps = GraspSet.concatenate(chunks, meta={})
-        verified = len(_distinct(np.flatnonzero(rows["passed"]), all_grasps.wrist_pos, all_grasps.wrist_quat, config))
-        say(f"refined and verified {done}/{len(candidates)} candidates: {verified} distinct verified")
-        if verify == "mujoco" and verified >= num_grasps:
-            break
-        if verify is None and done >= num_grasps:
-            break
+        judge = Judge(hand, geometry, config.verification_judge_config())
+    stages = _Stages(hand, nlp, judge, "learned" if refine == "learned" else "unrefined", workers)
+    if refine.startswith("learned"):  # the learned steps run on all candidates at once (torch, batched)
+        t0 = time.perf_counter()
+        candidates = refiner.refine(geometry, candidates, steps=config.learned_steps)
+        lap("refine", t0)
+    seconds.update(refine=seconds.get("refine", 0.0), verify=0.0)
+    state = {"candidates": candidates, "rounds": 0, "started": 0}
+
+    def next_grasp():
+        # the next candidate to start, or None: verification off and num_grasps started, the time
+        # budget passed (after the first), or the candidates used up after extra_rounds more draws
+        if verify != "mujoco" and state["started"] >= num_grasps:
+            return None
+        if time_budget_s is not None and state["started"] and time.perf_counter() - t_start > time_budget_s:
+            return None
+        while state["started"] >= len(state["candidates"]):
+            if verify != "mujoco" or state["rounds"] >= config.extra_rounds:
+                return None
+            state["rounds"] += 1
+            t0 = time.perf_counter()
+            more = draw(state["rounds"])
+            lap("prior", t0)
+            if refine.startswith("learned") and len(more):
+                t0 = time.perf_counter()
+                more = refiner.refine(geometry, more, steps=config.learned_steps)
+                lap("refine", t0)
+            if len(more):
+                state["candidates"] = GraspSet.concatenate([state["candidates"], more], meta=state["candidates"].meta)
+                say(f"prior: {len(more)} more candidates (round {state['rounds'] + 1})")
+        state["started"] += 1
+        return state["candidates"].subset([state["started"] - 1])
+
+    parts, rows, iterations = [], {"status": [], "grip": [], "passed": [], "refined_ok": []}, []
+    verified, all_grasps, worker_seconds = 0, None, [0.0, 0.0]
+    t_loop, outside = time.perf_counter(), seconds["prior"] + seconds["refine"]
+    try:
+        for grasp, status, grip, its, passed, shown, s_refine, s_verify in stages.results(next_grasp):
+            parts.append(grasp)
+            rows["status"].append(shown)
+            rows["grip"].append(grip)
+            rows["passed"].append(passed)
+            rows["refined_ok"].append(status == "ok")
+            if its is not None:
+                iterations.append(its)
+            worker_seconds[0] += s_refine
+            worker_seconds[1] += s_verify
+            if passed:
+                all_grasps = GraspSet.concatenate(parts, meta={})
+                verified = len(_distinct(np.flatnonzero(rows["passed"]), all_grasps, config))
+            say(f"candidate {len(parts)}: {shown} ({verified} distinct verified)")
+            if verify == "mujoco" and verified >= num_grasps:
+                break
+    finally:
+        stages.close()
+    # the loop's wall time (less the draws and learned steps in it), split between the two stages
+    # by the time each took in the workers
+    wall = time.perf_counter() - t_loop - (seconds["prior"] + seconds["refine"] - outside)
+    share = worker_seconds[0] / max(1e-12, sum(worker_seconds))
+    seconds["refine"] += wall * share
+    seconds["verify"] += wall * (1 - share)
+    candidates, rounds, done = state["candidates"], state["rounds"], len(parts)
+    all_grasps = GraspSet.concatenate(parts, meta={}) if parts else None
 
     t0 = time.perf_counter()
-    if all_grasps is not None:  # every chunk's grasps, concatenated by the loop
+    if all_grasps is not None:  # every candidate's refined grasp, in order
         grip = np.array(rows["grip"])
         key_grip = np.where(np.isfinite(grip), grip, np.inf)
         order = np.lexsort((key_grip, ~np.array(rows["refined_ok"]), ~np.array(rows["passed"])))
-        keep = _distinct(order, all_grasps.wrist_pos, all_grasps.wrist_quat, config)[: int(num_grasps)]
+        keep = _distinct(order, all_grasps, config)[: int(num_grasps)]
         status = np.array(rows["status"], dtype=str)[keep] if keep else np.zeros(0, dtype=str)
         out = all_grasps.subset(np.array(keep, dtype=int))
         out = dataclasses.replace(out, score=-grip[keep], status=status)

@@ -104,6 +104,15 @@ def test_more_candidates_are_drawn_while_too_few_are_verified(box_cloud):
         optigrasp.PlanConfig(extra_rounds=-1)
 
 
+def test_two_workers_plan_the_grasps_of_one(box_cloud):
+    one = optigrasp.plan_grasp(box_cloud, num_grasps=3, seed=4, config=optigrasp.PlanConfig(candidates=2))
+    two = optigrasp.plan_grasp(box_cloud, num_grasps=3, seed=4, workers=2, config=optigrasp.PlanConfig(candidates=2))
+    np.testing.assert_array_equal(two.wrist_pos, one.wrist_pos)
+    np.testing.assert_array_equal(two.squeeze_joints, one.squeeze_joints)
+    assert two.status.tolist() == one.status.tolist() and "verified" in set(one.status)
+    assert two.meta["candidates_processed"] == one.meta["candidates_processed"] and two.meta["workers"] == 2
+
+
 def test_same_seed_same_grasps(box_cloud):
     a = optigrasp.plan_grasp(box_cloud, num_grasps=2, verify=None, seed=5)
     b = optigrasp.plan_grasp(box_cloud, num_grasps=2, verify=None, seed=5)
@@ -113,11 +122,11 @@ def test_same_seed_same_grasps(box_cloud):
 
 
 def test_the_time_budget_is_honoured(box_cloud):
-    """With a budget, no chunk of candidates starts after it has passed."""
+    """With a budget, no candidate starts after it has passed (the first always runs)."""
     t0 = time.perf_counter()
     grasps = optigrasp.plan_grasp(box_cloud, num_grasps=2, seed=0, time_budget_s=0.01, config=optigrasp.PlanConfig(candidates=20))
-    assert grasps.meta["candidates_processed"] == 2 < grasps.meta["candidates"] == 40
-    assert len(grasps) <= 2 and time.perf_counter() - t0 < 60
+    assert grasps.meta["candidates_processed"] == 1 < grasps.meta["candidates"] == 40
+    assert len(grasps) == 1 and time.perf_counter() - t0 < 60
 
 
 def test_a_single_view_is_recognised(box_cloud):
