@@ -10,7 +10,7 @@ refined, and refined then nudged) with DexGraspBench's verdicts (its README says
 made): agreement overall, by kind and per object, the confusion, and each disagreement split
 into *near the threshold* (the judge that failed the grasp saw < 20° and < 65 mm) and *gross*.
 On the calibration grasps also the planner's settled verification (``--settle MM,DEG``, the
-default ``PlanConfig.verify_settle_m`` / ``_deg``): its verdicts against the protocol's (the
+default ``PlanConfig.verify_settle_m`` / ``_deg``, in its ``verify_chunk_steps``): its verdicts against the protocol's (the
 judge's above) and the simulation seconds of both.
 """
 
@@ -67,9 +67,9 @@ def main() -> int:
 
     if args.settle:
         mm, deg = (float(v) for v in args.settle.split(","))
-        settle = (1e-3 * mm, deg)
+        settle = PlanConfig(verify_settle_m=1e-3 * mm, verify_settle_deg=deg)
     else:
-        settle = (PlanConfig().verify_settle_m, PlanConfig().verify_settle_deg)
+        settle = PlanConfig()
     calibration = None if args.no_calibration else calibration_agreement(args.cases / "calibration", hand, args.workers, settle)
     if args.json:
         print(json.dumps({"cases": rows, "calibration": calibration, "provenance": provenance()}))
@@ -89,22 +89,24 @@ def main() -> int:
         print("  by kind: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in c["by_kind"].items()))
         print("  per object: " + ", ".join(f"{k} {100 * v:.0f} %" for k, v in c["per_object"].items()))
         st = c["settled"]
-        print(f"  settled verification ({1e3 * st['settle_m']:.1f} mm, {st['settle_deg']:.1f} deg): the protocol's verdict on {100 * st['agreement_with_protocol']:.1f} % "
+        print(f"  settled verification ({1e3 * st['settle_m']:.2f} mm, {st['settle_deg']:.2f} deg per chunk of {st['chunk_steps']} steps): the protocol's verdict on {100 * st['agreement_with_protocol']:.1f} % "
               f"(held there only {st['settled_only']}, the other way {st['protocol_only']}), {st['seconds']:.1f} s against the protocol's {st['protocol_seconds']:.1f} s")
     print(f"commit {provenance()['commit']}")
     return 0
 
 
-def calibration_agreement(folder: pathlib.Path, hand, workers: int, settle: tuple[float, float]) -> dict:
+def calibration_agreement(folder: pathlib.Path, hand, workers: int, settle) -> dict:
+    """Agreement with DexGraspBench on the calibration grasps; ``settle``: the PlanConfig whose
+    settled pushes (``settled_judge_config``) are compared with the protocol's."""
     from optigrasp import GraspSet
-    from optigrasp.evaluation.judge import JudgeConfig, judge
+    from optigrasp.evaluation.judge import judge
     from optigrasp.evaluation.judge import verdicts as replay
     from optigrasp.objects import load_object
 
     verdicts = json.loads((folder / "verdicts.json").read_text())
     agree, kinds, near, gross, dgb_only, project_only, per_object, n = [], [], 0, 0, 0, 0, {}, 0
     protocol, settled, seconds = [], [], {"protocol": 0.0, "settled": 0.0}  # the judge's own verdicts are the protocol's
-    settled_config = JudgeConfig(settle_m=settle[0], settle_deg=settle[1])
+    settled_config = settle.settled_judge_config()
     for name, entry in verdicts["objects"].items():
         grasps = GraspSet.load(folder / entry["grasps"])
         obj = load_object(name)
@@ -137,7 +139,7 @@ def calibration_agreement(folder: pathlib.Path, hand, workers: int, settle: tupl
         "by_kind": {k: float(agree[kinds == k].mean()) for k in ("coarse", "refined", "perturbed")},
         "per_object": per_object, "dgb_success_project_fail": dgb_only, "dgb_fail_project_success": project_only,
         "near_threshold": near, "gross": gross,
-        "settled": {"settle_m": settle[0], "settle_deg": settle[1], "agreement_with_protocol": float(np.mean(np.array(protocol) == np.array(settled))),
+        "settled": {"settle_m": settle.verify_settle_m, "settle_deg": settle.verify_settle_deg, "chunk_steps": settle.verify_chunk_steps, "agreement_with_protocol": float(np.mean(np.array(protocol) == np.array(settled))),
                     "settled_only": int(np.sum(np.array(settled) & ~np.array(protocol))), "protocol_only": int(np.sum(np.array(protocol) & ~np.array(settled))),
                     "seconds": seconds["settled"], "protocol_seconds": seconds["protocol"]},
         "dexgraspbench": {k: verdicts.get(k) for k in ("dexgraspbench_commit", "mujoco", "setting")},

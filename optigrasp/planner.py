@@ -109,10 +109,19 @@ class PlanConfig:
             runs on the cloud's geometry, not the true object: a grasp that holds there with room to
             spare holds on the true mesh more often (measured in docs/planner.md).
         verify_settle_m, verify_settle_deg: verification ends a push, as held, once the object has
-            moved less than this during each of two physics chunks in a row (0.2 s each;
-            ``JudgeConfig.settle_m``; 0 pushes for the protocol's full 2 s). On 174 refined grasps of
-            22 validation objects the verdicts at 0.5 mm / 0.5° were the protocol's in every case
-            (also at 0.2 mm and 1 mm), in 48 % of its time (docs/judge.md).
+            moved less than this during each of two physics chunks in a row
+            (``JudgeConfig.settle_m``; 0 pushes for the protocol's full 2 s). On 174 refined grasps of
+            22 validation objects the verdicts at 0.5 mm / 0.5° per 0.2 s chunk were the protocol's
+            in every case (also at 0.2 mm and 1 mm), in 48 % of its time (docs/judge.md).
+        verify_chunk_steps: physics steps of verification's chunks (the protocol's: 50, 0.2 s);
+            the push lasts as long (``hold_chunks`` scaled). Default 25 with half the settling
+            distance above (0.25 mm / 0.25° per 0.1 s: the same speed of the object), so a push
+            that holds ends after 0.3 s instead of 0.6 s: on 135 refined CVAE grasps of 17
+            validation objects (complete clouds, the planner's verification friction) the same
+            verdicts as at 50 steps in every case (and as without settling on all but one), in
+            71 % of the time (13.8 against 19.4 s; docs/judge.md); on single views of 33
+            validation objects the same grasps and verdicts on the true mesh (62.9 %), verification
+            in 19.6 s against 28.3 s.
         verify_fields: JudgeConfig fields over the protocol's for verification (after the
             tolerance and the settling above), as (name, value) pairs. Default: sliding friction
             0.4 instead of the protocol's 0.6, so that only grasps that hold with a margin pass:
@@ -137,8 +146,9 @@ class PlanConfig:
     completion_margin_reach_m: float = 0.02
     completion_checkpoint: str | None = None
     verify_tolerance: float = 1.0
-    verify_settle_m: float = 0.0005
-    verify_settle_deg: float = 0.5
+    verify_settle_m: float = 0.00025
+    verify_settle_deg: float = 0.25
+    verify_chunk_steps: int = 25
     verify_fields: tuple = (("friction", (0.4, 0.02)),)
     learned_steps: int = 2
     refine_checkpoint: str | None = None
@@ -159,6 +169,8 @@ class PlanConfig:
             raise InvalidConfig(f"verify_tolerance must be in (0, 1]; got {self.verify_tolerance}")
         if not (self.verify_settle_m >= 0 and self.verify_settle_deg >= 0):
             raise InvalidConfig("verify_settle_m and verify_settle_deg must be >= 0")
+        if not (isinstance(self.verify_chunk_steps, int) and 1 <= self.verify_chunk_steps <= 500):
+            raise InvalidConfig(f"verify_chunk_steps must be an integer in [1, 500]; got {self.verify_chunk_steps!r}")
         if not self.completion_margin_reach_m > 0:
             raise InvalidConfig("completion_margin_reach_m must be > 0")
         if not (isinstance(self.learned_steps, int) and 1 <= self.learned_steps <= 3):
@@ -179,15 +191,24 @@ class PlanConfig:
                 raise InvalidConfig(f"verify_fields: {unknown} are not JudgeConfig fields")
             JudgeConfig(**dict(self.verify_fields))  # a bad value fails here, before any work
 
+    def settled_judge_config(self, base=None):
+        """``base`` (default: the protocol's JudgeConfig) in chunks of ``verify_chunk_steps``, the
+        push as long, and pushes ended once settled (``verify_settle_m``, ``verify_settle_deg``)."""
+        from optigrasp.evaluation.judge import JudgeConfig
+
+        base = base or JudgeConfig()
+        hold_steps = base.hold_chunks * base.physics_steps_per_chunk
+        return dataclasses.replace(base, physics_steps_per_chunk=self.verify_chunk_steps, hold_chunks=max(1, round(hold_steps / self.verify_chunk_steps)),
+                                   settle_m=self.verify_settle_m, settle_deg=self.verify_settle_deg)
+
     def verification_judge_config(self):
-        """The JudgeConfig of verification: the protocol's, at ``verify_tolerance`` of its limits,
-        pushes ended once settled, and ``verify_fields`` over it."""
+        """The JudgeConfig of verification: :meth:`settled_judge_config` at ``verify_tolerance``
+        of the protocol's limits, and ``verify_fields`` over it."""
         from optigrasp.evaluation.judge import JudgeConfig
 
         base = JudgeConfig()
-        return dataclasses.replace(base, max_translation_m=self.verify_tolerance * base.max_translation_m,
-                                   max_rotation_deg=self.verify_tolerance * base.max_rotation_deg,
-                                   settle_m=self.verify_settle_m, settle_deg=self.verify_settle_deg, **dict(self.verify_fields))
+        return dataclasses.replace(self.settled_judge_config(base), max_translation_m=self.verify_tolerance * base.max_translation_m,
+                                   max_rotation_deg=self.verify_tolerance * base.max_rotation_deg, **dict(self.verify_fields))
 
 
 def _choice(name: str, value, choices) -> None:

@@ -19,7 +19,6 @@ result trains the CVAE like any dataset (``optigrasp train cvae
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import pathlib
 import sys
 import time
@@ -48,7 +47,7 @@ def main() -> int:
 
     from optigrasp import load_hand
     from optigrasp.dataset import FORMAT, GraspDataset, shard_chain, write_json_atomic, write_shard
-    from optigrasp.evaluation.judge import JudgeConfig, verdicts
+    from optigrasp.evaluation.judge import verdicts
     from optigrasp.grasps import GraspSet
     from optigrasp.objects import load_object
     from optigrasp.planner import PlanConfig
@@ -63,7 +62,7 @@ def main() -> int:
         return 2
     config = RefineConfig.for_hand(hand)
     plan = PlanConfig()  # pushes ended once settled, as plan_grasp's verification
-    judge_config = dataclasses.replace(JudgeConfig(), settle_m=plan.verify_settle_m, settle_deg=plan.verify_settle_deg)
+    judge_config = plan.settled_judge_config()
     objects = {}
 
     def totals() -> tuple[int, int]:  # grasps kept, grasps refined
