@@ -88,11 +88,14 @@ class PlanConfig:
             complete clouds; on single views of 32 training objects from 49.2 % to 61.7 %; 6 N
             and 10 N did as well, 15 N worse (fingers slam; docs/planner.md). ``refine()`` on a
             true mesh keeps 3 N (there 8 N gave no gain: 73.3 % against 75.4 %, bench_prior.py).
-        partial_clearance_m: ``grasp_clearance_m`` for a completed single view. Default 0.5 mm (the
-            NLP's own): the completion's error (~4 mm Chamfer) already keeps many hidden-side
-            contacts off the true surface (such grasps slip), and a wider clearance adds to it; on
-            views of 8 training objects, 37.5 % held on the true mesh at 0.5 mm against 28.1 % at
-            3 mm, and all within 1 mm of it (97 % at 3 mm).
+        partial_clearance_m: ``grasp_clearance_m`` for a completed single view. Default 1.5 mm
+            (against 3 mm for complete clouds: the completion's error, ~3 mm Chamfer, already keeps
+            many hidden-side contacts off the true surface, and a wide clearance adds to it). With
+            the 8 N squeeze, single views held on the true mesh 66.9 % of the time at 1.5 mm
+            against 61.9 % at 0.5 mm (58.8 % at 3 mm) on the 65 validation objects, 62.1 against
+            62.9 % on views of every 2nd one, 68.0 against 64.8 % on 32 training objects: 66.0
+            against 62.9 % pooled over the 520 grasps; within 1 mm of the true mesh 94.2 / 95.5 /
+            91.4 % against 93.1 / 90.9 / 90.6 % (docs/completion.md).
         completion_margin_m: where a completed single view is uncertain — far from every observed
             point — its surface is moved out along its normals by up to this much (in full at
             ``completion_margin_reach_m`` from the view's points and beyond, in proportion nearer;
@@ -141,7 +144,7 @@ class PlanConfig:
     duplicate_m: float = 0.01
     duplicate_deg: float = 15.0
     refine_fields: tuple = (("grasp_clearance_m", 0.003), ("squeeze_force_n", 8.0))
-    partial_clearance_m: float = 0.0005
+    partial_clearance_m: float = 0.0015
     completion_margin_m: float = 0.0015
     completion_margin_reach_m: float = 0.02
     completion_checkpoint: str | None = None
