@@ -124,7 +124,8 @@ class PlanConfig:
             verdicts as at 50 steps in every case (and as without settling on all but one), in
             71 % of the time (13.8 against 19.4 s; docs/judge.md); on single views of 33
             validation objects the same grasps and verdicts on the true mesh (62.9 %), verification
-            in 19.6 s against 28.3 s.
+            in 19.6 s against 28.3 s. On the 240 borderline calibration grasps, made to sit on
+            the judge's threshold, 98.8 % of the protocol's verdicts against 99.6 % at 50 steps.
         verify_fields: JudgeConfig fields over the protocol's for verification (after the
             tolerance and the settling above), as (name, value) pairs. Default: sliding friction
             0.4 instead of the protocol's 0.6, so that only grasps that hold with a margin pass:
