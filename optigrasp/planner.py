@@ -234,19 +234,19 @@ def _angle_deg(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
     return np.degrees(2 * np.arccos(np.clip(np.abs(qb @ qa), 0.0, 1.0)))
 
 
-def _duplicates(i: int, others: np.ndarray, grasps, config: PlanConfig) -> bool:
-    """Whether grasp ``i``'s wrist lies within both duplicate limits of one of ``others``'."""
-    if not len(others):
+def _duplicates(pos: np.ndarray, quat: np.ndarray, others_pos: np.ndarray, others_quat: np.ndarray, config: PlanConfig) -> bool:
+    """Whether a wrist at ``pos``, ``quat`` lies within both duplicate limits of one of the others."""
+    if not len(others_pos):
         return False
-    close = np.linalg.norm(grasps.wrist_pos[others] - grasps.wrist_pos[i], axis=1) <= config.duplicate_m
-    return bool((close & (_angle_deg(grasps.wrist_quat[i], grasps.wrist_quat[others]) <= config.duplicate_deg)).any())
+    close = np.linalg.norm(others_pos - pos, axis=1) <= config.duplicate_m
+    return bool((close & (_angle_deg(quat, others_quat) <= config.duplicate_deg)).any())
 
 
 def _distinct(order, grasps, config: PlanConfig) -> list[int]:
     """The grasps of ``order`` that no earlier one of them duplicates, in order."""
     kept: list[int] = []
     for i in order:
-        if not _duplicates(i, np.array(kept, dtype=int), grasps, config):
+        if not _duplicates(grasps.wrist_pos[i], grasps.wrist_quat[i], grasps.wrist_pos[kept], grasps.wrist_quat[kept], config):
             kept.append(int(i))
     return kept
 
@@ -438,7 +438,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
 
         return sample_grasps(hand, geometry, n_candidates, config.sampling_attempts * int(num_grasps), seed=round_seed)[0]
 
-    candidates, rounds = draw(0), 0
+    candidates = draw(0)
     lap("prior", t0)
     say(f"prior: {len(candidates)} candidates ({prior})")
 
@@ -494,7 +494,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         return state["candidates"].subset([state["started"] - 1])
 
     parts, rows, iterations = [], {"status": [], "grip": [], "passed": [], "refined_ok": []}, []
-    verified, all_grasps, worker_seconds = 0, None, [0.0, 0.0]
+    verified_pos, verified_quat, worker_seconds = [], [], [0.0, 0.0]  # the distinct verified grasps' wrists
     t_loop, outside = time.perf_counter(), seconds["prior"] + seconds["refine"]
     try:
         for grasp, status, grip, its, passed, shown, s_refine, s_verify in stages.results(next_grasp):
@@ -507,9 +507,11 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
                 iterations.append(its)
             worker_seconds[0] += s_refine
             worker_seconds[1] += s_verify
-            if passed:
-                all_grasps = GraspSet.concatenate(parts, meta={})
-                verified = len(_distinct(np.flatnonzero(rows["passed"]), all_grasps, config))
+            pos, quat = grasp.wrist_pos[0], grasp.wrist_quat[0]
+            if passed and not _duplicates(pos, quat, np.reshape(verified_pos, (-1, 3)), np.reshape(verified_quat, (-1, 4)), config):
+                verified_pos.append(pos)
+                verified_quat.append(quat)
+            verified = len(verified_pos)
             say(f"candidate {len(parts)}: {shown} ({verified} distinct verified)")
             if verify == "mujoco" and verified >= num_grasps:
                 break
@@ -521,7 +523,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     share = worker_seconds[0] / max(1e-12, sum(worker_seconds))
     seconds["refine"] += wall * share
     seconds["verify"] += wall * (1 - share)
-    candidates, rounds, done = state["candidates"], state["rounds"], len(parts)
+    candidates, rounds, done, verified = state["candidates"], state["rounds"], len(parts), len(verified_pos)
     all_grasps = GraspSet.concatenate(parts, meta={}) if parts else None
 
     t0 = time.perf_counter()
