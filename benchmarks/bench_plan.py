@@ -2,6 +2,7 @@
 
     python benchmarks/bench_plan.py [--objects validation] [--stride 4] [--num 4] [--rows complete,complete_told,complete_noverify,single,complete_w2]
                                     [--seed 0] [--judge-workers 2] [--refine-set NAME=JSON] [--plan-set NAME=JSON] [--json OUT.json]
+                                    [--save-grasps DIR]
 
 For every ``--stride``-th object of ``--objects``: a **complete** cloud (2048 surface samples of
 the mesh, moved to a random rigid frame, seeded per object) and a **single** depth view
@@ -19,6 +20,9 @@ The returned grasps are taken to the mesh frame and judged there (fc setting, th
 convex pieces). Figures per row: judged success of the returned grasps (and of those the
 planner calls verified), the share within 1 mm of the true mesh (coal penetration depth), seconds
 per stage (summed over objects) and per returned grasp, IPOPT iterations per refined grasp.
+``--json`` also records every returned grasp's verdict on the true mesh, by object;
+``--save-grasps DIR`` writes the returned grasps of each row and object, in the mesh frame, as
+``DIR/ROW/OBJECT.npz``.
 """
 
 import os
@@ -63,6 +67,7 @@ def main() -> int:
     parser.add_argument("--refine-set", action="append", default=[], metavar="NAME=JSON", help="a RefineConfig field for every row, over PlanConfig's default refine_fields")
     parser.add_argument("--plan-set", action="append", default=[], metavar="NAME=JSON", help="a PlanConfig field (not refine_fields) for every row")
     parser.add_argument("--json", type=pathlib.Path)
+    parser.add_argument("--save-grasps", type=pathlib.Path, metavar="DIR", help="write each row's returned grasps (mesh frame) as DIR/ROW/OBJECT.npz")
     args = parser.parse_args()
     rows = [r for r in args.rows.split(",") if r]
     unknown = sorted(set(rows) - set(ROWS))
@@ -101,7 +106,7 @@ def main() -> int:
     results = {}
     for row in rows:
         spec = ROWS[row]
-        rec = {"success": [], "verified": [], "pen_mm": [], "failure": [], "contacts": [], "seconds": {}, "returned": 0, "ipopt": [], "decided_partial": 0}
+        rec = {"success": [], "verified": [], "pen_mm": [], "failure": [], "contacts": [], "seconds": {}, "returned": 0, "ipopt": [], "decided_partial": 0, "by_object": {}}
         t_row = time.perf_counter()
         for name in names:
             cloud, to_mesh = inputs[name][spec["input"]]
@@ -114,12 +119,18 @@ def main() -> int:
             rec["decided_partial"] += g.meta["view"]["decided"] == "partial"
             rec["returned"] += len(g)
             if len(g):
-                v = judge(hand, load_object(name), g.transformed(to_mesh), workers=args.judge_workers)
+                in_mesh = g.transformed(to_mesh)
+                if args.save_grasps:
+                    (args.save_grasps / row).mkdir(parents=True, exist_ok=True)
+                    in_mesh.save(args.save_grasps / row / f"{name}.npz")
+                v = judge(hand, load_object(name), in_mesh, workers=args.judge_workers)
                 rec["success"].extend(v.success.tolist())
                 rec["verified"].extend((g.status == "verified").tolist())
                 rec["pen_mm"].extend(v.penetration_depth_mm.tolist())
                 rec["failure"].extend(v.failure.tolist())
                 rec["contacts"].extend(v.contact_count_squeezed.tolist())
+                rec["by_object"][name] = {"status": g.status.tolist(), "success": v.success.tolist(), "failure": v.failure.tolist(),
+                                          "pen_mm": v.penetration_depth_mm.tolist()}
             print(f"{row:18s} {name:14s} {len(g)} grasps, true-mesh success {np.mean(v.success) if len(g) else 0:4.0%}, "
                   f"{g.meta['seconds']['total']:.2f} s", flush=True)
         success, verified, pen = np.array(rec["success"]), np.array(rec["verified"]), np.array(rec["pen_mm"])
@@ -138,6 +149,7 @@ def main() -> int:
             "verified_failures": {str(k): int(n) for k, n in zip(*np.unique(failure[lost], return_counts=True))},
             "contacts_squeezed_verified_success": float(np.nanmean(contacts[verified & success])) if (verified & success).any() else None,
             "contacts_squeezed_verified_failed": float(np.nanmean(contacts[lost])) if lost.any() else None,
+            "by_object": rec["by_object"],
         }
     print()
     print(f"{'row':18s} {'grasps':>6s} {'success':>8s} {'of verified':>11s} {'≤1 mm':>6s} {'s/grasp':>8s} {'ipopt':>6s}  seconds per stage (all objects)")

@@ -8,7 +8,10 @@ For every object of ``--objects`` (a set name or comma-separated names): 2048 su
 its mesh, moved to a random rigid frame (seeded per object), are the cloud; the prior samples
 ``--per-object`` grasps from it (one batch, timed on one core); the grasps are taken back to the
 mesh frame and judged (fc setting) on the object's convex pieces: **raw** samples. They are then
-refined by the NLP (the hand's defaults, one core, timed) and judged again: **CVAE → NLP**.
+refined by the NLP (the hand's defaults, one core, timed) and judged again: **CVAE → NLP**; of
+those, the better half of each object's grasps as ``refine()`` ranks them (status ok first, then
+the grip residual; what a planner keeps when it refines twice the grasps it needs): **CVAE → NLP,
+best half** (its seconds per grasp count every refinement, over half as many grasps).
 The same cloud in the mesh frame gives the same grasps moved (the canonical frame): the largest
 difference is printed. The **sampling baseline** (``sample_grasps``, the DVGG annotation
 procedure used as a planner) runs on the first ``--baseline-objects`` objects, ``--per-object``
@@ -48,6 +51,14 @@ def judged(hand, obj, grasps, workers):
     from optigrasp.evaluation.judge import judge
 
     return judge(hand, obj, grasps, workers=workers)
+
+
+def best_half(res) -> np.ndarray:
+    """Indices of the better half (rounded up) of refined grasps: status ok first, then the grip
+    residual (NaN, no balanced grip, last)."""
+    grip = np.where(np.isfinite(res.grip_residual), res.grip_residual, np.inf)
+    order = np.lexsort((grip, res.status != "ok"))
+    return order[: (len(order) + 1) // 2]
 
 
 def summarize(rows: dict) -> dict:
@@ -113,7 +124,7 @@ def main() -> int:
     prior = GraspPrior.load(hand, args.checkpoint)
     names = resolve_object_names(args.objects)
     config = RefineConfig.for_hand(hand, {name: json.loads(value) for name, _, value in (item.partition("=") for item in args.refine_set)})
-    keys = ("raw", "cvae_nlp", "sampling_raw", "sampling_nlp")
+    keys = ("raw", "cvae_nlp", "cvae_nlp_best_half", "sampling_raw", "sampling_nlp")
     rows = {k: {"success": [], "penetration_mm": [], "self_mm": [], "sample_seconds": [], "nlp_seconds": [], "ipopt": [], "joint_std": [], "status": []} for k in keys}
     max_frame_diff = 0.0
     t_start = time.perf_counter()
@@ -151,6 +162,18 @@ def main() -> int:
         res = refine(hand, obj, raw, config)
         v_ref = judged(hand, obj, res.grasps, args.judge_workers)
         record("cvae_nlp", res.grasps, v_ref, sample_s, res)
+        best = best_half(res)
+        r = rows["cvae_nlp_best_half"]
+        r["success"].extend(v_ref.success[best].tolist())
+        r["penetration_mm"].extend(v_ref.penetration_depth_mm[best].tolist())
+        r["self_mm"].extend(v_ref.self_penetration_mm[best].tolist())
+        r["sample_seconds"].append(sample_s)
+        r["nlp_seconds"].extend(res.seconds.tolist())  # every refinement: the cost of the half kept
+        r["ipopt"].extend(res.inner_iterations.tolist())
+        r["status"].extend(str(v) for v in res.status[best])
+        d = diversity(res.grasps.subset(best), v_ref.success[best])
+        if d["n"] >= 2:
+            r["joint_std"].append(d["joint_std_mean_rad"])
         line = f"{name:16s} raw {v_raw.success.mean():5.0%}  cvae→nlp {v_ref.success.mean():5.0%}  sample {1e3 * sample_s:6.1f} ms  nlp median {np.median(res.seconds):.3f} s"
         if n_obj < args.baseline_objects:
             t0 = time.perf_counter()
@@ -181,10 +204,10 @@ def main() -> int:
         coverage.append(coverage_rate(prior.sample(points, 64, seed=args.seed, temperature=args.temperature).wrist_pos, positives, 0.02))
     summary = summarize(rows)
     print()
-    print(f"{'row':14s} {'grasps':>6s} {'success':>8s} {'pen≤1mm':>8s} {'self≤1mm':>8s} {'sample s/g':>10s} {'nlp med s':>9s} {'ipopt':>6s} {'s/grasp':>8s} {'s/success':>9s} {'joint std':>9s}")
+    print(f"{'row':18s} {'grasps':>6s} {'success':>8s} {'pen≤1mm':>8s} {'self≤1mm':>8s} {'sample s/g':>10s} {'nlp med s':>9s} {'ipopt':>6s} {'s/grasp':>8s} {'s/success':>9s} {'joint std':>9s}")
     for key, s in summary.items():
         fmt = lambda v, f: (f % v) if v is not None else "—"  # noqa: E731
-        print(f"{key:14s} {s['grasps']:6d} {100 * s['success']:7.1f}% {100 * s['penetration_le_1mm']:7.1f}% {100 * s['self_penetration_le_1mm']:7.1f}% "
+        print(f"{key:18s} {s['grasps']:6d} {100 * s['success']:7.1f}% {100 * s['penetration_le_1mm']:7.1f}% {100 * s['self_penetration_le_1mm']:7.1f}% "
               f"{s['sample_seconds_per_grasp']:10.4f} {fmt(s['nlp_seconds_median'], '%9.3f')} {fmt(s['ipopt_iterations_mean'], '%6.1f')} "
               f"{s['seconds_per_grasp']:8.3f} {fmt(s['seconds_per_success'], '%9.3f')} {fmt(s['joint_std_of_successes_rad'], '%9.3f')}")
     for key, s in summary.items():

@@ -34,9 +34,11 @@ returns the same grasps as with one. The grasps returned are ranked:
 verified first, then refinement status ok, then by grip residual (``score`` = −grip residual); a
 grasp whose wrist lies within ``duplicate_m`` and ``duplicate_deg`` of a better one is dropped.
 Status of each: ``verified`` (passed the judge), ``failed_<reason>`` (the judge's reason:
-``dropped``, ``initial_penetration``, ``unstable``), or the refinement's status (``penetration``,
-``no_contact``, ``solver_failed``: such grasps are not replayed, as they rank below every ok
-one; ``ok`` when not verified; ``learned`` after the learned steps alone, ``unrefined`` with no refinement).
+``dropped``, ``initial_penetration``, ``unstable``), ``too_close`` (refined ok, but the grasp's
+posture comes within ``min_clearance_m`` of the cloud's geometry), or the refinement's status
+(``penetration``, ``no_contact``, ``solver_failed``: such grasps are not replayed, as they rank
+below every ok one; ``ok`` when not verified; ``learned`` after the learned steps alone,
+``unrefined`` with no refinement).
 """
 
 from __future__ import annotations
@@ -105,6 +107,15 @@ class PlanConfig:
             90.0 %; 3 mm: 60.8 %), of 32 training objects 69.5 % against 63.3 % (docs/completion.md).
             0 leaves the completion as it is.
         completion_margin_reach_m: distance from the observed points at which the margin is whole.
+        min_clearance_m: a grasp the NLP calls ok whose posture (every collision geom of the hand)
+            still comes closer than this to the cloud's geometry is not replayed; it ranks with the
+            grasps the refinement did not call ok, as ``too_close``. The NLP asks for
+            ``grasp_clearance_m`` but may end short of it (the constraint is elastic), and the
+            cloud's geometry lies up to millimetres inside the true surface between its points.
+            Default 0.5 mm: on complete clouds of the 65 validation objects (4 grasps each, judged
+            on the true mesh) 99.2 % of the grasps were within 1 mm of the true mesh against 97.3 %
+            without (success 88.5 against 89.2 %: two grasps); on single views 94.6 against
+            94.2 % (success 68.1 against 66.9 %; docs/planner.md). 0: no check.
         completion_checkpoint: a completion network's checkpoint (``completion="learned"``;
             default: the shipped one).
         verify_tolerance: share of the judge's limits (5 cm, 15°) that verification allows the
@@ -148,6 +159,7 @@ class PlanConfig:
     partial_clearance_m: float = 0.0015
     completion_margin_m: float = 0.0015
     completion_margin_reach_m: float = 0.02
+    min_clearance_m: float = 0.0005
     completion_checkpoint: str | None = None
     verify_tolerance: float = 1.0
     verify_settle_m: float = 0.00025
@@ -167,6 +179,8 @@ class PlanConfig:
             raise InvalidConfig("duplicate_m and duplicate_deg must be >= 0")
         if not self.partial_clearance_m >= 0:
             raise InvalidConfig("partial_clearance_m must be >= 0")
+        if not 0 <= self.min_clearance_m <= 0.01:
+            raise InvalidConfig(f"min_clearance_m must be in [0, 0.01] m; got {self.min_clearance_m}")
         if not 0 <= self.completion_margin_m <= 0.02:
             raise InvalidConfig(f"completion_margin_m must be in [0, 0.02] m; got {self.completion_margin_m}")
         if not 0 < self.verify_tolerance <= 1:
@@ -279,8 +293,9 @@ class _Stages:
     most of what the second core gave.
     """
 
-    def __init__(self, hand, nlp, judge, label: str, workers: int):
+    def __init__(self, hand, nlp, judge, label: str, workers: int, min_clearance_m: float = 0.0):
         self.hand, self.nlp, self.judge, self.label, self.workers = hand, nlp, judge, label, int(workers)
+        self.min_clearance_m = float(min_clearance_m)
         self._pool = None
 
     def run(self, grasp):
@@ -290,6 +305,9 @@ class _Stages:
         if self.nlp is not None:
             result = self.nlp(grasp)
             grasp, status, grip, its = result.grasps, str(result.status[0]), float(result.grip_residual[0]), int(result.inner_iterations[0])
+            if status == "ok" and self.min_clearance_m > 0:
+                gap = self.nlp.linearizer.min_distance(grasp.wrist_pos[0], grasp.wrist_quat[0], grasp.joints[0], cutoff=self.min_clearance_m)
+                status = "too_close" if gap < self.min_clearance_m else status
         else:
             status, grip, its = self.label, float("nan"), None
         t1 = time.perf_counter()
@@ -461,7 +479,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         from optigrasp.evaluation.judge import Judge
 
         judge = Judge(hand, geometry, config.verification_judge_config())
-    stages = _Stages(hand, nlp, judge, "learned" if refine == "learned" else "unrefined", workers)
+    stages = _Stages(hand, nlp, judge, "learned" if refine == "learned" else "unrefined", workers, config.min_clearance_m)
     if refine.startswith("learned"):  # the learned steps run on all candidates at once (torch, batched)
         t0 = time.perf_counter()
         candidates = refiner.refine(geometry, candidates, steps=config.learned_steps)

@@ -104,6 +104,30 @@ def test_more_candidates_are_drawn_while_too_few_are_verified(box_cloud):
         optigrasp.PlanConfig(extra_rounds=-1)
 
 
+def test_grasps_closer_than_the_minimum_clearance_are_not_kept_as_ok(box_cloud):
+    """``min_clearance_m``: a refined grasp whose posture comes closer than this to the cloud's
+    geometry is ``too_close`` (not replayed, ranked below the ok ones)."""
+    from optigrasp.geometry import ObjectGeometry
+
+    hand = optigrasp.load_hand("allegro")
+    geometry = ObjectGeometry.from_cloud(box_cloud)
+
+    def clearance(g, i):  # the posture's smallest signed distance to the cloud's geometry, m
+        poses = hand.geom_poses(g.wrist_pos[i], g.wrist_quat[i], g.joints[i])
+        return min(geometry.shape_distance(geom.shape, T, 0.2, witness=False)[0] for geom, T in zip(hand.geoms, poses))
+
+    base = optigrasp.plan_grasp(box_cloud, num_grasps=3, verify=None, seed=5, config=optigrasp.PlanConfig(min_clearance_m=0.0))
+    assert "too_close" not in set(base.status)
+    gaps = np.array([clearance(base, i) for i in range(len(base))])
+    # a minimum between the two smallest clearances: the closest grasp, and only it, is too close
+    limit = float(np.mean(np.sort(gaps)[:2]))
+    checked = optigrasp.plan_grasp(box_cloud, num_grasps=3, verify=None, seed=5, config=optigrasp.PlanConfig(min_clearance_m=limit))
+    assert checked.status.tolist() == ["ok", "ok", "too_close"]  # ranked below the ok ones
+    assert all((checked.status[i] == "too_close") == (clearance(checked, i) < limit) for i in range(3))
+    with pytest.raises(InvalidConfig, match="min_clearance_m"):
+        optigrasp.PlanConfig(min_clearance_m=-0.001)
+
+
 def test_two_workers_plan_the_grasps_of_one(box_cloud):
     one = optigrasp.plan_grasp(box_cloud, num_grasps=3, seed=4, config=optigrasp.PlanConfig(candidates=2))
     two = optigrasp.plan_grasp(box_cloud, num_grasps=3, seed=4, workers=2, config=optigrasp.PlanConfig(candidates=2))
