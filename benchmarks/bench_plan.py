@@ -19,7 +19,8 @@ with ``plan_grasp`` (the shipped CVAE, the NLP) and a row's own settings:
 The returned grasps are taken to the mesh frame and judged there (fc setting, the object's own
 convex pieces). Figures per row: judged success of the returned grasps (and of those the
 planner calls verified), the share within 1 mm of the true mesh (coal penetration depth), seconds
-per stage (summed over objects) and per returned grasp, IPOPT iterations per refined grasp.
+per stage (summed over objects) and per returned grasp, IPOPT iterations per refined grasp,
+candidates processed (refined, and replayed if ok) per returned grasp.
 ``--json`` also records every returned grasp's verdict on the true mesh, by object;
 ``--save-grasps DIR`` writes the returned grasps of each row and object, in the mesh frame, as
 ``DIR/ROW/OBJECT.npz``.
@@ -106,7 +107,7 @@ def main() -> int:
     results = {}
     for row in rows:
         spec = ROWS[row]
-        rec = {"success": [], "verified": [], "pen_mm": [], "failure": [], "contacts": [], "seconds": {}, "returned": 0, "ipopt": [], "decided_partial": 0, "by_object": {}}
+        rec = {"success": [], "verified": [], "pen_mm": [], "failure": [], "contacts": [], "seconds": {}, "returned": 0, "ipopt": [], "decided_partial": 0, "by_object": {}, "processed": 0}
         t_row = time.perf_counter()
         for name in names:
             cloud, to_mesh = inputs[name][spec["input"]]
@@ -117,6 +118,7 @@ def main() -> int:
             if g.meta["ipopt_iterations_mean"] is not None:
                 rec["ipopt"].append(g.meta["ipopt_iterations_mean"])
             rec["decided_partial"] += g.meta["view"]["decided"] == "partial"
+            rec["processed"] += g.meta["candidates_processed"]
             rec["returned"] += len(g)
             if len(g):
                 in_mesh = g.transformed(to_mesh)
@@ -144,6 +146,8 @@ def main() -> int:
             "within_1mm": float(np.mean(pen <= 1.0)) if len(pen) else None,
             "seconds": rec["seconds"], "seconds_per_returned_grasp": rec["seconds"].get("total", 0.0) / max(1, rec["returned"]),
             "ipopt_iterations_mean": float(np.mean(rec["ipopt"])) if rec["ipopt"] else None,
+            # candidates refined (and replayed if ok) per grasp returned: the work, whatever the machine's speed
+            "candidates_per_returned_grasp": rec["processed"] / max(1, rec["returned"]),
             "decided_partial": rec["decided_partial"], "wall_seconds": time.perf_counter() - t_row,
             # why verified grasps fail on the true mesh, and how many bodies touch it after the squeeze
             "verified_failures": {str(k): int(n) for k, n in zip(*np.unique(failure[lost], return_counts=True))},
@@ -152,12 +156,12 @@ def main() -> int:
             "by_object": rec["by_object"],
         }
     print()
-    print(f"{'row':18s} {'grasps':>6s} {'success':>8s} {'of verified':>11s} {'≤1 mm':>6s} {'s/grasp':>8s} {'ipopt':>6s}  seconds per stage (all objects)")
+    print(f"{'row':18s} {'grasps':>6s} {'success':>8s} {'of verified':>11s} {'≤1 mm':>6s} {'s/grasp':>8s} {'ipopt':>6s} {'cand/g':>6s}  seconds per stage (all objects)")
     fmt = lambda v, f: (f % v) if v is not None else "—"  # noqa: E731
     for row, r in results.items():
         stages = ", ".join(f"{k} {v:.1f}" for k, v in r["seconds"].items() if k != "total")
         print(f"{row:18s} {r['returned']:6d} {fmt(r['success'] and 100 * r['success'], '%7.1f%%')} {fmt(r['success_of_verified'] and 100 * r['success_of_verified'], '%10.1f%%')} "
-              f"{fmt(r['within_1mm'] and 100 * r['within_1mm'], '%5.1f%%')} {r['seconds_per_returned_grasp']:8.3f} {fmt(r['ipopt_iterations_mean'], '%6.1f')}  {stages}")
+              f"{fmt(r['within_1mm'] and 100 * r['within_1mm'], '%5.1f%%')} {r['seconds_per_returned_grasp']:8.3f} {fmt(r['ipopt_iterations_mean'], '%6.1f')} {r['candidates_per_returned_grasp']:6.2f}  {stages}")
     print()
     print("verified grasps that fail on the true mesh, by reason; bodies touching the true mesh after the squeeze (held / failed):")
     for row, r in results.items():
