@@ -143,17 +143,20 @@ def main() -> int:
         max_frame_diff = max(max_frame_diff, float(np.abs(same.wrist_pos - raw.wrist_pos).max()), float(np.abs(same.joints - raw.joints).max()))
         obj = load_object(name)
 
-        def record(key, grasps, verdict, seconds, res=None):
+        def record(key, grasps, verdict, seconds, res=None, keep=None):
+            # keep: the indices the row returns (default all); its seconds and iterations count
+            # every grasp refined
+            keep = np.arange(len(grasps)) if keep is None else keep
             r = rows[key]
-            r["success"].extend(verdict.success.tolist())
-            r["penetration_mm"].extend(verdict.penetration_depth_mm.tolist())
-            r["self_mm"].extend(verdict.self_penetration_mm.tolist())
+            r["success"].extend(verdict.success[keep].tolist())
+            r["penetration_mm"].extend(verdict.penetration_depth_mm[keep].tolist())
+            r["self_mm"].extend(verdict.self_penetration_mm[keep].tolist())
             r["sample_seconds"].append(seconds)
             if res is not None:
                 r["nlp_seconds"].extend(res.seconds.tolist())
                 r["ipopt"].extend(res.inner_iterations.tolist())
-                r["status"].extend(str(v) for v in res.status)
-            d = diversity(grasps, verdict.success)
+                r["status"].extend(str(v) for v in res.status[keep])
+            d = diversity(grasps.subset(keep), verdict.success[keep])
             if d["n"] >= 2:
                 r["joint_std"].append(d["joint_std_mean_rad"])
 
@@ -162,18 +165,7 @@ def main() -> int:
         res = refine(hand, obj, raw, config)
         v_ref = judged(hand, obj, res.grasps, args.judge_workers)
         record("cvae_nlp", res.grasps, v_ref, sample_s, res)
-        best = best_half(res)
-        r = rows["cvae_nlp_best_half"]
-        r["success"].extend(v_ref.success[best].tolist())
-        r["penetration_mm"].extend(v_ref.penetration_depth_mm[best].tolist())
-        r["self_mm"].extend(v_ref.self_penetration_mm[best].tolist())
-        r["sample_seconds"].append(sample_s)
-        r["nlp_seconds"].extend(res.seconds.tolist())  # every refinement: the cost of the half kept
-        r["ipopt"].extend(res.inner_iterations.tolist())
-        r["status"].extend(str(v) for v in res.status[best])
-        d = diversity(res.grasps.subset(best), v_ref.success[best])
-        if d["n"] >= 2:
-            r["joint_std"].append(d["joint_std_mean_rad"])
+        record("cvae_nlp_best_half", res.grasps, v_ref, sample_s, res, keep=best_half(res))
         line = f"{name:16s} raw {v_raw.success.mean():5.0%}  cvae→nlp {v_ref.success.mean():5.0%}  sample {1e3 * sample_s:6.1f} ms  nlp median {np.median(res.seconds):.3f} s"
         if n_obj < args.baseline_objects:
             t0 = time.perf_counter()
