@@ -77,11 +77,15 @@ class PlanConfig:
         sampling_attempts: annotation attempts per grasp asked for (``prior="sampling"``).
         duplicate_m, duplicate_deg: a grasp whose wrist is within both of a better one's is a duplicate.
         refine_fields: RefineConfig fields over the hand's defaults (``RefineConfig.for_hand``),
-            as (name, value) pairs. Default: the grasp kept 3 mm clear of the cloud's geometry
-            (``grasp_clearance_m``; the squeeze still closes to contact), since a cloud's
-            geometry only approximates the object between its points: on complete clouds of 17
-            validation objects, 91 % of the grasps were within 1 mm of the true mesh at the
-            NLP's 0.5 mm, 97 % at 2 mm, 100 % at 3 mm (benchmarks/bench_plan.py); and a squeeze
+            as (name, value) pairs. Default: the grasp kept 1.5 mm clear of the cloud's geometry
+            (``grasp_clearance_m``, against the NLP's own 0.5 mm; the squeeze still closes to
+            contact), since a cloud's geometry only approximates the object between its points,
+            with ``min_clearance_m`` below as the check after the NLP. On complete clouds of the 65
+            validation objects (4 grasps each, judged on the true mesh) 1.5 mm held 92.7 % of the
+            time at seeds 0 and 1 against 88.5 and 88.1 % at 3 mm (1 mm: 92.3 %, 2 mm: 90.8 %, seed
+            0), on 32 training objects 86.7 / 94.5 % against 90.6 / 90.6 %: 92.0 against 89.0 %
+            pooled over 776 grasps, 99.2 % within 1 mm of the true mesh either way, with 13 % fewer
+            candidates per returned grasp (docs/planner.md); and a squeeze
             that pushes each finger with 8 N rather than the NLP's 3 N (``squeeze_force_n``): the
             cloud's geometry (a completion's above all) misplaces the surface by millimetres, and a
             squeeze that stops at 3 N closes too little to reach the true surface when it lies
@@ -91,8 +95,8 @@ class PlanConfig:
             and 10 N did as well, 15 N worse (fingers slam; docs/planner.md). ``refine()`` on a
             true mesh keeps 3 N (there 8 N gave no gain: 73.3 % against 75.4 %, bench_prior.py).
         partial_clearance_m: ``grasp_clearance_m`` for a completed single view. Default 1.5 mm
-            (against 3 mm for complete clouds: the completion's error, ~3 mm Chamfer, already keeps
-            many hidden-side contacts off the true surface, and a wide clearance adds to it). With
+            (the completion's error, ~3 mm Chamfer, already keeps many hidden-side contacts off the
+            true surface, and a wide clearance adds to it; complete clouds take the same 1.5 mm). With
             the 8 N squeeze, single views held on the true mesh 66.9 % of the time at 1.5 mm
             against 61.9 % at 0.5 mm (58.8 % at 3 mm) on the 65 validation objects, 62.1 against
             62.9 % on views of every 2nd one, 68.0 against 64.8 % on 32 training objects: 66.0
@@ -155,7 +159,7 @@ class PlanConfig:
     sampling_attempts: int = 40
     duplicate_m: float = 0.01
     duplicate_deg: float = 15.0
-    refine_fields: tuple = (("grasp_clearance_m", 0.003), ("squeeze_force_n", 8.0))
+    refine_fields: tuple = (("grasp_clearance_m", 0.0015), ("squeeze_force_n", 8.0))
     partial_clearance_m: float = 0.0015
     completion_margin_m: float = 0.0015
     completion_margin_reach_m: float = 0.02
