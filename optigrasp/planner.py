@@ -81,11 +81,11 @@ class PlanConfig:
             (``grasp_clearance_m``, against the NLP's own 0.5 mm; the squeeze still closes to
             contact), since a cloud's geometry only approximates the object between its points,
             with ``min_clearance_m`` below as the check after the NLP. On complete clouds of the 65
-            validation objects (4 grasps each, judged on the true mesh) 1.5 mm held 92.7 % of the
-            time at seeds 0 and 1 against 88.5 and 88.1 % at 3 mm (1 mm: 92.3 %, 2 mm: 90.8 %, seed
-            0), on 32 training objects 86.7 / 94.5 % against 90.6 / 90.6 %: 92.0 against 89.0 %
-            pooled over 776 grasps, 99.2 % within 1 mm of the true mesh either way, with 13 % fewer
-            candidates per returned grasp (docs/planner.md); and a squeeze
+            validation objects (4 grasps each, judged on the true mesh) 1.5 mm held 92.7 / 92.7 /
+            91.9 % of the time at seeds 0 / 1 / 2 against 88.5 / 88.1 / 89.6 % at 3 mm (1 mm:
+            92.3 %, 2 mm: 90.8 %, seed 0), on 32 training objects 86.7 / 94.5 % against 90.6 /
+            90.6 %: 92.0 against 89.2 % pooled over 1,036 grasps, 99.3 against 99.4 % within 1 mm
+            of the true mesh, with 13 % fewer candidates per returned grasp (docs/planner.md); and a squeeze
             that pushes each finger with 8 N rather than the NLP's 3 N (``squeeze_force_n``): the
             cloud's geometry (a completion's above all) misplaces the surface by millimetres, and a
             squeeze that stops at 3 N closes too little to reach the true surface when it lies
