@@ -14,8 +14,10 @@ The stages, each timed (``grasps.meta["seconds"]``):
 3. **completion** (single views only): the view, in its camera frame (z away from the camera),
    is completed (``completion="learned"``: :func:`optigrasp.prior.completion.complete_cloud`;
    ``"extrude"``, ``"mirror"``: geometric guesses; ``"none"``: planned on as it is); the view's
-   own points are kept beside the completion's, and the grasp keeps ``partial_clearance_m`` from
-   the completed geometry instead of ``grasp_clearance_m``;
+   own points are kept beside the completion's, the completed points the camera would have seen
+   are dropped (``completion_carve_m``), those far from the view moved out
+   (``completion_margin_m``), and the grasp keeps ``partial_clearance_m`` from the completed
+   geometry instead of ``grasp_clearance_m``;
 4. **geometry**: :meth:`ObjectGeometry.from_cloud` (surface normals, convex pieces);
 5. **prior**: ``candidates`` × ``num_grasps`` coarse grasps from the CVAE (``prior="cvae"``,
    :class:`optigrasp.prior.GraspPrior`) or the sampling baseline (``prior="sampling"``);
@@ -111,6 +113,20 @@ class PlanConfig:
             90.0 %; 3 mm: 60.8 %), of 32 training objects 69.5 % against 63.3 % (docs/completion.md).
             0 leaves the completion as it is.
         completion_margin_reach_m: distance from the observed points at which the margin is whole.
+        completion_carve_m: a completed single view loses the points the camera would have seen
+            (:func:`carve_view`, before the margin): those whose (x, y) lies farther than this
+            from every observed point's (beside the view's outline, seen along z) or that lie
+            more than this in front of the nearest observed point. The network's points beside
+            the outline (1.6 % of them) lay 2–14 mm outside the true surface on average.
+            Default 4 mm: single views of the 65 validation objects held on the true mesh
+            71.5 / 62.7 / 60.4 % of the time at seeds 0 / 1 / 2 against 60.8 / 60.0 / 56.5 %
+            without (2.5 mm: 67.7 / 59.2 %; 6 mm: 64.2 / 58.5 %, seeds 0 / 1), of 32 training
+            objects 61.7 / 59.4 % against 66.4 / 51.6 % at seeds 0 / 1: 63.8 against 59.1 % pooled
+            over 1,036 grasps, within 1 mm of the true mesh 92.8 against 93.4 % (docs/completion.md).
+            It reads the view as seen from far (along z, no perspective): where an object widens
+            away from a near camera, its hidden side may reach beyond the outline by up to its
+            offset from the axis × its depth behind the outline / the camera's distance (5 mm for
+            5 cm and 5 cm at 0.5 m), and is carved there too. 0: no carve.
         min_clearance_m: a grasp the NLP calls ok whose posture (every collision geom of the hand)
             still comes closer than this to the cloud's geometry is not replayed; it ranks with the
             grasps the refinement did not call ok, as ``too_close``. The NLP asks for
@@ -163,6 +179,7 @@ class PlanConfig:
     partial_clearance_m: float = 0.0015
     completion_margin_m: float = 0.0015
     completion_margin_reach_m: float = 0.02
+    completion_carve_m: float = 0.004
     min_clearance_m: float = 0.0005
     completion_checkpoint: str | None = None
     verify_tolerance: float = 1.0
@@ -193,6 +210,8 @@ class PlanConfig:
             raise InvalidConfig("verify_settle_m and verify_settle_deg must be >= 0")
         if not (isinstance(self.verify_chunk_steps, int) and 1 <= self.verify_chunk_steps <= 500):
             raise InvalidConfig(f"verify_chunk_steps must be an integer in [1, 500]; got {self.verify_chunk_steps!r}")
+        if not 0 <= self.completion_carve_m <= 0.02:
+            raise InvalidConfig(f"completion_carve_m must be in [0, 0.02] m; got {self.completion_carve_m}")
         if not self.completion_margin_reach_m > 0:
             raise InvalidConfig("completion_margin_reach_m must be > 0")
         if not (isinstance(self.learned_steps, int) and 1 <= self.learned_steps <= 3):
@@ -267,6 +286,18 @@ def _distinct(order, grasps, config: PlanConfig) -> list[int]:
         if not _duplicates(grasps.wrist_pos[i], grasps.wrist_quat[i], grasps.wrist_pos[kept], grasps.wrist_quat[kept], config):
             kept.append(int(i))
     return kept
+
+
+def carve_view(pts: np.ndarray, observed: np.ndarray, tolerance_m: float) -> np.ndarray:
+    """The points ``pts`` of a completed view (camera frame, z away from the camera) that the
+    camera's view allows: those whose (x, y) lies within ``tolerance_m`` of an ``observed`` point's
+    and that lie no more than ``tolerance_m`` in front of (at smaller z than) that nearest observed
+    point. What lies beside the view's outline or before its surface would have been seen."""
+    from scipy.spatial import cKDTree
+
+    gap, nearest = cKDTree(observed[:, :2]).query(pts[:, :2])
+    keep = (gap <= tolerance_m) & (pts[:, 2] >= observed[nearest, 2] - tolerance_m)
+    return pts[keep]
 
 
 def widen_uncertain(pts: np.ndarray, normals: np.ndarray, observed: np.ndarray, margin_m: float, reach_m: float) -> np.ndarray:
@@ -438,6 +469,8 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     t0 = time.perf_counter()
     from optigrasp.geometry import ObjectGeometry, cloud_normals
 
+    if completed and config.completion_carve_m > 0:
+        planned_on = carve_view(planned_on, points, config.completion_carve_m)
     if completed and config.completion_margin_m > 0:  # normals only: the geometry is built once, widened
         planned_on = widen_uncertain(*cloud_normals(planned_on), points, config.completion_margin_m, config.completion_margin_reach_m)
     geometry = ObjectGeometry.from_cloud(planned_on)

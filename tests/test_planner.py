@@ -190,6 +190,36 @@ def test_a_completed_view_is_solid_behind_what_the_camera_sees():
     assert np.mean(cKDTree(view.points).query(hidden)[0] < 0.01) < 0.5  # which the view alone does not reach
 
 
+def test_the_carve_drops_completed_points_the_camera_would_have_seen():
+    """``completion_carve_m``: completed points beside the view's outline or in front of its
+    surface go, those behind the surface stay; on a real completion the points that go lie
+    farther from the true surface than those that stay."""
+    from optigrasp.objects import object_path
+    from optigrasp.planner import PlanConfig, carve_view
+    from optigrasp.prior.completion import complete_cloud
+    from optigrasp.views import partial_view
+
+    # a flat patch seen face-on: z = 0 over [-2, 2] cm in x and y
+    g = np.linspace(-0.02, 0.02, 21)
+    patch = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    patch = np.c_[patch, np.zeros(len(patch))]
+    behind, before, beside = [0.0, 0.0, 0.03], [0.0, 0.0, -0.01], [0.03, 0.0, 0.03]
+    kept = carve_view(np.array([behind, before, beside]), patch, 0.004)
+    np.testing.assert_array_equal(kept, [behind])
+
+    mesh = trimesh.load(object_path("torus_v00"), force="mesh")
+    view = partial_view(mesh, seed=1)
+    full = complete_cloud(view.points)
+    kept = carve_view(full, view.points, 0.004)
+    assert 0 < len(full) - len(kept) < 0.2 * len(full)
+    to_object = view.cloud_to_object
+    gone = np.array([p for p in full if not (kept == p).all(axis=1).any()])
+    distance = lambda pts: np.abs(trimesh.proximity.signed_distance(mesh, pts @ to_object[:3, :3].T + to_object[:3, 3]))  # noqa: E731
+    assert distance(gone).mean() > 1.5 * distance(kept).mean()
+    with pytest.raises(InvalidConfig, match="completion_carve_m"):
+        PlanConfig(completion_carve_m=-0.001)
+
+
 def test_the_completion_margin_moves_only_what_the_view_did_not_see():
     """``completion_margin_m``: completed points far from the view move out by the margin, nearer
     ones by less, the view's own points not at all."""
