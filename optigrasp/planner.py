@@ -121,8 +121,9 @@ class PlanConfig:
             Default 4 mm: single views of the 65 validation objects held on the true mesh
             71.5 / 62.7 / 60.4 % of the time at seeds 0 / 1 / 2 against 60.8 / 60.0 / 56.5 %
             without (2.5 mm: 67.7 / 59.2 %; 6 mm: 64.2 / 58.5 %, seeds 0 / 1), of 32 training
-            objects 61.7 / 59.4 % against 66.4 / 51.6 % at seeds 0 / 1: 63.8 against 59.1 % pooled
-            over 1,036 grasps, within 1 mm of the true mesh 92.8 against 93.4 % (docs/completion.md).
+            objects 61.7 / 59.4 / 55.5 % against 66.4 / 51.6 / 53.1 % at seeds 0 / 1 / 2: 62.9
+            against 58.4 % pooled over 1,164 grasps, within 1 mm of the true mesh 92.6 against
+            93.0 % (docs/completion.md).
             It reads the view as seen from far (along z, no perspective): where an object widens
             away from a near camera, its hidden side may reach beyond the outline by up to its
             offset from the axis × its depth behind the outline / the camera's distance (5 mm for
