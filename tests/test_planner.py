@@ -213,7 +213,9 @@ def test_the_carve_drops_completed_points_the_camera_would_have_seen():
     kept = carve_view(full, view.points, 0.004)
     assert 0 < len(full) - len(kept) < 0.2 * len(full)
     to_object = view.cloud_to_object
-    gone = np.array([p for p in full if not (kept == p).all(axis=1).any()])
+    from scipy.spatial import cKDTree
+
+    gone = full[cKDTree(kept).query(full)[0] > 0]
     distance = lambda pts: np.abs(trimesh.proximity.signed_distance(mesh, pts @ to_object[:3, :3].T + to_object[:3, 3]))  # noqa: E731
     assert distance(gone).mean() > 1.5 * distance(kept).mean()
     with pytest.raises(InvalidConfig, match="completion_carve_m"):
