@@ -16,8 +16,9 @@ The stages, each timed (``grasps.meta["seconds"]``):
    ``"extrude"``, ``"mirror"``: geometric guesses; ``"none"``: planned on as it is); the view's
    own points are kept beside the completion's, the completed points the camera would have seen
    are dropped (``completion_carve_m``), those far from the view moved out
-   (``completion_margin_m``), and the grasp keeps ``partial_clearance_m`` from the completed
-   geometry instead of ``grasp_clearance_m``;
+   (``completion_margin_m``), the grasp keeps ``partial_clearance_m`` from the completed
+   geometry instead of ``grasp_clearance_m``, and verification allows the object
+   ``partial_verify_tolerance`` of the judge's limits instead of ``verify_tolerance``;
 4. **geometry**: :meth:`ObjectGeometry.from_cloud` (surface normals, convex pieces);
 5. **prior**: ``candidates`` × ``num_grasps`` coarse grasps from the CVAE (``prior="cvae"``,
    :class:`optigrasp.prior.GraspPrior`) or the sampling baseline (``prior="sampling"``);
@@ -143,6 +144,15 @@ class PlanConfig:
             object to move under the pushes. 1 (the default): the protocol's own. Verification
             runs on the cloud's geometry, not the true object: a grasp that holds there with room to
             spare holds on the true mesh more often (measured in docs/planner.md).
+        partial_verify_tolerance: ``verify_tolerance`` for a completed single view. Default 0.4
+            (2 cm, 6°; the object's rotation is the binding limit): the hidden side is the
+            network's guess, and of the grasps that held on it at the protocol's limits those
+            that turned the object less held on the true mesh more often. Single views held on
+            the true mesh 73.5 / 73.1 / 66.5 % of the time at seeds 0 / 1 / 2 against 71.5 / 62.7 /
+            60.4 % at 1 on the 65 validation objects, 58.6 / 69.5 / 67.2 % against 61.7 / 59.4 /
+            55.5 % on 32 training objects: 69.1 against 62.9 % pooled over 1,164 grasps (within
+            1 mm of the true mesh 92.4 against 92.6 %), for about twice the candidates per grasp
+            and 40–70 % more seconds (docs/completion.md).
         verify_settle_m, verify_settle_deg: verification ends a push, as held, once the object has
             moved less than this during each of two physics chunks in a row
             (``JudgeConfig.settle_m``; 0 pushes for the protocol's full 2 s). On 174 refined grasps of
@@ -184,6 +194,7 @@ class PlanConfig:
     min_clearance_m: float = 0.0005
     completion_checkpoint: str | None = None
     verify_tolerance: float = 1.0
+    partial_verify_tolerance: float = 0.4
     verify_settle_m: float = 0.00025
     verify_settle_deg: float = 0.25
     verify_chunk_steps: int = 25
@@ -205,8 +216,9 @@ class PlanConfig:
             raise InvalidConfig(f"min_clearance_m must be in [0, 0.01] m; got {self.min_clearance_m}")
         if not 0 <= self.completion_margin_m <= 0.02:
             raise InvalidConfig(f"completion_margin_m must be in [0, 0.02] m; got {self.completion_margin_m}")
-        if not 0 < self.verify_tolerance <= 1:
-            raise InvalidConfig(f"verify_tolerance must be in (0, 1]; got {self.verify_tolerance}")
+        for name in ("verify_tolerance", "partial_verify_tolerance"):
+            if not 0 < getattr(self, name) <= 1:
+                raise InvalidConfig(f"{name} must be in (0, 1]; got {getattr(self, name)}")
         if not (self.verify_settle_m >= 0 and self.verify_settle_deg >= 0):
             raise InvalidConfig("verify_settle_m and verify_settle_deg must be >= 0")
         if not (isinstance(self.verify_chunk_steps, int) and 1 <= self.verify_chunk_steps <= 500):
@@ -243,14 +255,16 @@ class PlanConfig:
         return dataclasses.replace(base, physics_steps_per_chunk=self.verify_chunk_steps, hold_chunks=max(1, round(hold_steps / self.verify_chunk_steps)),
                                    settle_m=self.verify_settle_m, settle_deg=self.verify_settle_deg)
 
-    def verification_judge_config(self):
+    def verification_judge_config(self, partial: bool = False):
         """The JudgeConfig of verification: :meth:`settled_judge_config` at ``verify_tolerance``
-        of the protocol's limits, and ``verify_fields`` over it."""
+        (``partial_verify_tolerance`` for a completed single view, ``partial``) of the protocol's
+        limits, and ``verify_fields`` over it."""
         from optigrasp.evaluation.judge import JudgeConfig
 
         base = JudgeConfig()
-        return dataclasses.replace(self.settled_judge_config(base), max_translation_m=self.verify_tolerance * base.max_translation_m,
-                                   max_rotation_deg=self.verify_tolerance * base.max_rotation_deg, **dict(self.verify_fields))
+        share = self.partial_verify_tolerance if partial else self.verify_tolerance
+        return dataclasses.replace(self.settled_judge_config(base), max_translation_m=share * base.max_translation_m,
+                                   max_rotation_deg=share * base.max_rotation_deg, **dict(self.verify_fields))
 
 
 def _choice(name: str, value, choices) -> None:
@@ -516,7 +530,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     if verify == "mujoco":
         from optigrasp.evaluation.judge import Judge
 
-        judge = Judge(hand, geometry, config.verification_judge_config())
+        judge = Judge(hand, geometry, config.verification_judge_config(partial=completed))
     stages = _Stages(hand, nlp, judge, "learned" if refine == "learned" else "unrefined", workers, config.min_clearance_m)
     if refine.startswith("learned"):  # the learned steps run on all candidates at once (torch, batched)
         t0 = time.perf_counter()

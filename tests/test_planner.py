@@ -91,6 +91,24 @@ def test_verification_allows_the_share_of_the_judges_limits_asked_for(box_cloud)
         optigrasp.PlanConfig(verify_fields=(("friction_coefficient", 0.5),))
 
 
+def test_a_completed_view_is_verified_at_its_own_share_of_the_limits(box_cloud):
+    """``partial_verify_tolerance`` replaces ``verify_tolerance`` for a completed single view, and
+    only there: at 50 µm nothing verifies on the view, while the complete cloud is unchanged."""
+    from optigrasp.objects import object_path
+    from optigrasp.views import partial_view
+
+    view = partial_view(trimesh.load(object_path("box_v00"), force="mesh"), seed=1)
+    few = dict(candidates=1, extra_rounds=0)
+    loose = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=optigrasp.PlanConfig(partial_verify_tolerance=1.0, **few))
+    strict = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=optigrasp.PlanConfig(partial_verify_tolerance=0.001, **few))
+    assert loose.meta["view"]["completed"] and "verified" in set(loose.status)
+    assert "verified" not in set(strict.status) and "failed_dropped" in set(strict.status)
+    complete = optigrasp.plan_grasp(box_cloud, num_grasps=2, seed=0, config=optigrasp.PlanConfig(candidates=1, partial_verify_tolerance=0.001))
+    assert "verified" in set(complete.status)
+    with pytest.raises(InvalidConfig, match="partial_verify_tolerance"):
+        optigrasp.PlanConfig(partial_verify_tolerance=1.5)
+
+
 def test_more_candidates_are_drawn_while_too_few_are_verified(box_cloud):
     """``extra_rounds``: when every candidate is used up short of the grasps asked for, more are
     drawn (with seeds derived from the plan's), at most that many times."""
