@@ -151,8 +151,9 @@ class PlanConfig:
             the true mesh 73.5 / 73.1 / 66.5 % of the time at seeds 0 / 1 / 2 against 71.5 / 62.7 /
             60.4 % at 1 on the 65 validation objects, 58.6 / 69.5 / 67.2 % against 61.7 / 59.4 /
             55.5 % on 32 training objects: 69.1 against 62.9 % pooled over 1,164 grasps (within
-            1 mm of the true mesh 92.4 against 92.6 %), for about twice the candidates per grasp
-            and 40–70 % more seconds (docs/completion.md).
+            1 mm of the true mesh 92.4 against 92.6 %), for 1.9× the candidates per grasp and
+            40–70 % more seconds; 0.6 gave 66.2 % (1.4× the candidates), 0.3 69.4 % (2.5×;
+            docs/completion.md).
         verify_settle_m, verify_settle_deg: verification ends a push, as held, once the object has
             moved less than this during each of two physics chunks in a row
             (``JudgeConfig.settle_m``; 0 pushes for the protocol's full 2 s). On 174 refined grasps of
