@@ -37,7 +37,9 @@ returns the same grasps as with one. The grasps returned are ranked:
 verified first, then refinement status ok, then by grip residual (``score`` = −grip residual); a
 grasp whose wrist lies within ``duplicate_m`` and ``duplicate_deg`` of a better one is dropped.
 Status of each: ``verified`` (passed the judge), ``failed_<reason>`` (the judge's reason:
-``dropped``, ``initial_penetration``, ``unstable``), ``too_close`` (refined ok, but the grasp's
+``dropped``, ``initial_penetration``, ``unstable``; ``failed_<reason>_elsewhere``: it held on the
+planned geometry but not on another guess at a single view's hidden side,
+``partial_verify_rolls_deg``), ``too_close`` (refined ok, but the grasp's
 posture comes within ``min_clearance_m`` of the cloud's geometry), or the refinement's status
 (``penetration``, ``no_contact``, ``solver_failed``: such grasps are not replayed, as they rank
 below every ok one; ``ok`` when not verified; ``learned`` after the learned steps alone,
@@ -154,6 +156,12 @@ class PlanConfig:
             1 mm of the true mesh 92.4 against 92.6 %), for 1.9× the candidates per grasp and
             40–70 % more seconds; 0.6 gave 66.2 % (1.4× the candidates), 0.3 69.4 % (2.5×;
             docs/completion.md).
+        partial_verify_rolls_deg: other guesses at a single view's hidden side that a grasp must
+            also hold on (``completion="learned"`` only): for each angle the view is completed
+            rolled by it about the viewing axis (the network's guess changes with the roll), the
+            completion rolled back, carved and widened like the first, and a grasp verified on the
+            first is replayed on each (at ``partial_verify_tolerance``); it is verified only if it
+            holds on all. Default ``()``: none (measured in docs/completion.md).
         verify_settle_m, verify_settle_deg: verification ends a push, as held, once the object has
             moved less than this during each of two physics chunks in a row
             (``JudgeConfig.settle_m``; 0 pushes for the protocol's full 2 s). On 174 refined grasps of
@@ -196,6 +204,7 @@ class PlanConfig:
     completion_checkpoint: str | None = None
     verify_tolerance: float = 1.0
     partial_verify_tolerance: float = 0.4
+    partial_verify_rolls_deg: tuple = ()
     verify_settle_m: float = 0.00025
     verify_settle_deg: float = 0.25
     verify_chunk_steps: int = 25
@@ -224,6 +233,10 @@ class PlanConfig:
             raise InvalidConfig("verify_settle_m and verify_settle_deg must be >= 0")
         if not (isinstance(self.verify_chunk_steps, int) and 1 <= self.verify_chunk_steps <= 500):
             raise InvalidConfig(f"verify_chunk_steps must be an integer in [1, 500]; got {self.verify_chunk_steps!r}")
+        rolls = self.partial_verify_rolls_deg
+        if not (isinstance(rolls, (tuple, list)) and len(rolls) <= 8 and all(isinstance(r, (int, float)) and np.isfinite(r) for r in rolls)):
+            raise InvalidConfig(f"partial_verify_rolls_deg must be a tuple of at most 8 angles in degrees; got {rolls!r}")
+        object.__setattr__(self, "partial_verify_rolls_deg", tuple(float(r) for r in rolls))
         if not 0 <= self.completion_carve_m <= 0.02:
             raise InvalidConfig(f"completion_carve_m must be in [0, 0.02] m; got {self.completion_carve_m}")
         if not self.completion_margin_reach_m > 0:
@@ -344,8 +357,9 @@ class _Stages:
     most of what the second core gave.
     """
 
-    def __init__(self, hand, nlp, judge, label: str, workers: int, min_clearance_m: float = 0.0):
+    def __init__(self, hand, nlp, judge, label: str, workers: int, min_clearance_m: float = 0.0, also=()):
         self.hand, self.nlp, self.judge, self.label, self.workers = hand, nlp, judge, label, int(workers)
+        self.also = list(also)  # Judges on other geometries a verified grasp must also hold on
         self.min_clearance_m = float(min_clearance_m)
         self._pool = None
 
@@ -368,6 +382,11 @@ class _Stages:
         if self.judge is not None and status in ("ok", "learned", "unrefined"):
             row = self.judge.rows(grasp, metrics=False)[0]
             passed, shown = bool(row["success"]), "verified" if row["success"] else f"failed_{row['failure']}"
+            for other in self.also if passed else ():
+                row = other.rows(grasp, metrics=False)[0]
+                if not row["success"]:
+                    passed, shown = False, f"failed_{row['failure']}_elsewhere"
+                    break
         return grasp, status, grip, its, passed, shown, t1 - t0, time.perf_counter() - t1
 
     def results(self, next_grasp):
@@ -477,8 +496,8 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     if completed:
         from optigrasp.prior.completion import complete_view, load_completion
 
-        model = load_completion(config.completion_checkpoint) if completion == "learned" else None
-        planned_on = complete_view(points, completion, seed=seed, model=model)
+        completion_model = load_completion(config.completion_checkpoint) if completion == "learned" else None
+        planned_on = complete_view(points, completion, seed=seed, model=completion_model)
         say(f"completion: {len(points)} view points + {len(planned_on) - len(points)} completed ({completion})")
     lap("completion", t0)
 
@@ -520,6 +539,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
 
         refiner = shipped_refiner(hand) if config.refine_checkpoint is None else LearnedRefiner.load(hand, config.refine_checkpoint)
     nlp = judge = None
+    also = []
     if refine.endswith("nlp"):
         from optigrasp.solvers.config import RefineConfig
         from optigrasp.solvers.refine import Refiner
@@ -532,7 +552,19 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         from optigrasp.evaluation.judge import Judge
 
         judge = Judge(hand, geometry, config.verification_judge_config(partial=completed))
-    stages = _Stages(hand, nlp, judge, "learned" if refine == "learned" else "unrefined", workers, config.min_clearance_m)
+        if completed and completion == "learned" and config.partial_verify_rolls_deg:
+            t0 = time.perf_counter()
+            for roll in config.partial_verify_rolls_deg:
+                ca, sa = np.cos(np.radians(roll)), np.sin(np.radians(roll))
+                R = np.array([[ca, -sa, 0.0], [sa, ca, 0.0], [0.0, 0.0, 1.0]])  # about the viewing axis, z
+                other = complete_view(points @ R.T, completion, seed=seed, model=completion_model) @ R
+                if config.completion_carve_m > 0:
+                    other = carve_view(other, points, config.completion_carve_m)
+                if config.completion_margin_m > 0:
+                    other = widen_uncertain(*cloud_normals(other), points, config.completion_margin_m, config.completion_margin_reach_m)
+                also.append(Judge(hand, ObjectGeometry.from_cloud(other), config.verification_judge_config(partial=True)))
+            lap("geometry", t0)
+    stages = _Stages(hand, nlp, judge, "learned" if refine == "learned" else "unrefined", workers, config.min_clearance_m, also)
     if refine.startswith("learned"):  # the learned steps run on all candidates at once (torch, batched)
         t0 = time.perf_counter()
         candidates = refiner.refine(geometry, candidates, steps=config.learned_steps)
