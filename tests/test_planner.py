@@ -111,8 +111,8 @@ def test_a_completed_view_is_verified_at_its_own_share_of_the_limits(box_cloud):
 
 def test_a_view_verified_on_other_guesses_at_its_hidden_side():
     """``partial_verify_rolls_deg``: a grasp verified on the completed view is verified only if it
-    also holds on the completion of the view rolled about the viewing axis; a roll of 0 (the same
-    guess) changes nothing."""
+    also holds on the completion of the view rolled about the viewing axis (here a bowl's view,
+    where one grasp does not); a roll of 0 (the same guess) changes nothing."""
     from optigrasp.evaluation.judge import Judge
     from optigrasp.geometry import ObjectGeometry, cloud_normals
     from optigrasp.objects import object_path
@@ -120,22 +120,24 @@ def test_a_view_verified_on_other_guesses_at_its_hidden_side():
     from optigrasp.prior.completion import complete_view, load_completion
     from optigrasp.views import partial_view
 
-    view = partial_view(trimesh.load(object_path("box_v00"), force="mesh"), seed=1)
-    few = dict(candidates=2, extra_rounds=0)
+    view = partial_view(trimesh.load(object_path("bowl_v00"), force="mesh"), seed=1)
+    few = dict(candidates=2, extra_rounds=0, partial_verify_tolerance=1.0)
     base = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=PlanConfig(**few))
     same = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=PlanConfig(partial_verify_rolls_deg=(0.0,), **few))
     assert same.status.tolist() == base.status.tolist() and "verified" in set(base.status)
     np.testing.assert_array_equal(same.wrist_pos, base.wrist_pos)
     rolled = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=PlanConfig(partial_verify_rolls_deg=(90.0,), **few))
     # the rolled guess, built here as the planner builds it: every grasp verified holds on it
-    config = PlanConfig()
+    config = PlanConfig(**few)
     R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     other = complete_view(view.points @ R.T, "learned", seed=0, model=load_completion(None)) @ R
     other = carve_view(other, view.points, config.completion_carve_m)
     other = widen_uncertain(*cloud_normals(other), view.points, config.completion_margin_m, config.completion_margin_reach_m)
     judge = Judge(optigrasp.load_hand("allegro"), ObjectGeometry.from_cloud(other), config.verification_judge_config(partial=True))
-    verified = [i for i in range(len(rolled)) if rolled.status[i] == "verified"]
-    assert verified and all(judge.rows(rolled.subset([i]), metrics=False)[0]["success"] for i in verified)
+    holds = [bool(judge.rows(rolled.subset([i]), metrics=False)[0]["success"]) for i in range(len(rolled))]
+    assert "verified" in set(rolled.status) and "failed_dropped_elsewhere" in set(rolled.status)
+    assert all(held for held, status in zip(holds, rolled.status) if status == "verified")
+    assert not any(held for held, status in zip(holds, rolled.status) if status.endswith("_elsewhere"))
     with pytest.raises(InvalidConfig, match="partial_verify_rolls_deg"):
         PlanConfig(partial_verify_rolls_deg="90")
 
