@@ -121,7 +121,8 @@ class PlanConfig:
             from every observed point's (beside the view's outline, seen along z) or that lie
             more than this in front of the nearest observed point. The network's points beside
             the outline (1.6 % of them) lay 2–14 mm outside the true surface on average.
-            Default 4 mm: single views of the 65 validation objects held on the true mesh
+            Default 4 mm: single views of the 65 validation objects (verified at the protocol's
+            limits, before ``partial_verify_tolerance``) held on the true mesh
             71.5 / 62.7 / 60.4 % of the time at seeds 0 / 1 / 2 against 60.8 / 60.0 / 56.5 %
             without (2.5 mm: 67.7 / 59.2 %; 6 mm: 64.2 / 58.5 %, seeds 0 / 1), of 32 training
             objects 61.7 / 59.4 / 55.5 % against 66.4 / 51.6 / 53.1 % at seeds 0 / 1 / 2: 62.9
