@@ -330,6 +330,19 @@ def carve_view(pts: np.ndarray, observed: np.ndarray, tolerance_m: float) -> np.
     return pts[keep]
 
 
+def _carved_and_widened(completed: np.ndarray, observed: np.ndarray, config: "PlanConfig") -> np.ndarray:
+    """A completed view as the planner plans on it: carved (``completion_carve_m``), then moved out
+    where the view did not see (``completion_margin_m``; normals only: the geometry is built once,
+    from the widened points)."""
+    from optigrasp.geometry import cloud_normals
+
+    if config.completion_carve_m > 0:
+        completed = carve_view(completed, observed, config.completion_carve_m)
+    if config.completion_margin_m > 0:
+        completed = widen_uncertain(*cloud_normals(completed), observed, config.completion_margin_m, config.completion_margin_reach_m)
+    return completed
+
+
 def widen_uncertain(pts: np.ndarray, normals: np.ndarray, observed: np.ndarray, margin_m: float, reach_m: float) -> np.ndarray:
     """The points ``pts`` of a completed view, each moved out along its outward unit normal by
     ``margin_m`` × min(1, distance to the nearest ``observed`` point / ``reach_m``)."""
@@ -503,12 +516,10 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     lap("completion", t0)
 
     t0 = time.perf_counter()
-    from optigrasp.geometry import ObjectGeometry, cloud_normals
+    from optigrasp.geometry import ObjectGeometry
 
-    if completed and config.completion_carve_m > 0:
-        planned_on = carve_view(planned_on, points, config.completion_carve_m)
-    if completed and config.completion_margin_m > 0:  # normals only: the geometry is built once, widened
-        planned_on = widen_uncertain(*cloud_normals(planned_on), points, config.completion_margin_m, config.completion_margin_reach_m)
+    if completed:
+        planned_on = _carved_and_widened(planned_on, points, config)
     geometry = ObjectGeometry.from_cloud(planned_on)
     lap("geometry", t0)
     say(f"geometry: {len(geometry.pieces)} convex pieces")
@@ -558,11 +569,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
             for roll in config.partial_verify_rolls_deg:
                 ca, sa = np.cos(np.radians(roll)), np.sin(np.radians(roll))
                 R = np.array([[ca, -sa, 0.0], [sa, ca, 0.0], [0.0, 0.0, 1.0]])  # about the viewing axis, z
-                other = complete_view(points @ R.T, completion, seed=seed, model=completion_model) @ R
-                if config.completion_carve_m > 0:
-                    other = carve_view(other, points, config.completion_carve_m)
-                if config.completion_margin_m > 0:
-                    other = widen_uncertain(*cloud_normals(other), points, config.completion_margin_m, config.completion_margin_reach_m)
+                other = _carved_and_widened(complete_view(points @ R.T, completion, seed=seed, model=completion_model) @ R, points, config)
                 also.append(Judge(hand, ObjectGeometry.from_cloud(other), config.verification_judge_config(partial=True)))
             lap("geometry", t0)
     stages = _Stages(hand, nlp, judge, "learned" if refine == "learned" else "unrefined", workers, config.min_clearance_m, also)
