@@ -34,12 +34,13 @@ replayed, until ``num_grasps`` distinct grasps are verified, the candidates run 
 way finish; the first always runs). With ``workers`` > 1 a pool of processes works on the next
 candidates while the results are read in order, so the plan stops at the same candidate and
 returns the same grasps as with one. The grasps returned are ranked:
-verified first, then refinement status ok, then by grip residual (``score`` = −grip residual); a
+verified first, then those that held on the planned geometry only (``_elsewhere`` below), then
+refinement status ok, then by grip residual (``score`` = −grip residual); a
 grasp whose wrist lies within ``duplicate_m`` and ``duplicate_deg`` of a better one is dropped.
 Status of each: ``verified`` (passed the judge), ``failed_<reason>`` (the judge's reason:
 ``dropped``, ``initial_penetration``, ``unstable``; ``failed_<reason>_elsewhere``: it held on the
 planned geometry but not on another guess at a single view's hidden side,
-``partial_verify_rolls_deg``), ``too_close`` (refined ok, but the grasp's
+``partial_verify_depth_scales``, ``partial_verify_rolls_deg``), ``too_close`` (refined ok, but the grasp's
 posture comes within ``min_clearance_m`` of the cloud's geometry), or the refinement's status
 (``penetration``, ``no_contact``, ``solver_failed``: such grasps are not replayed, as they rank
 below every ok one; ``ok`` when not verified; ``learned`` after the learned steps alone,
@@ -161,8 +162,16 @@ class PlanConfig:
             also hold on (``completion="learned"`` only): for each angle the view is completed
             rolled by it about the viewing axis (the network's guess changes with the roll), the
             completion rolled back, carved and widened like the first, and a grasp verified on the
-            first is replayed on each (at ``partial_verify_tolerance``); it is verified only if it
+            first is replayed on each (at ``partial_other_tolerance``); it is verified only if it
             holds on all. Default ``()``: none (measured in docs/completion.md).
+        partial_verify_depth_scales: more guesses at a single view's hidden side, by its depth:
+            for each factor the planned completion's points behind the seen surface (farther along
+            the viewing axis than the observed point nearest them across it) are moved so that
+            their depth behind it is scaled by the factor, then widened like the first; a grasp
+            must also hold on each, as for the rolls. Default ``()``: none (measured in
+            docs/completion.md).
+        partial_other_tolerance: ``verify_tolerance`` on those other guesses (rolls, depth
+            scales). Default 1: the protocol's limits.
         verify_settle_m, verify_settle_deg: verification ends a push, as held, once the object has
             moved less than this during each of two physics chunks in a row
             (``JudgeConfig.settle_m``; 0 pushes for the protocol's full 2 s). On 174 refined grasps of
@@ -206,6 +215,8 @@ class PlanConfig:
     verify_tolerance: float = 1.0
     partial_verify_tolerance: float = 0.4
     partial_verify_rolls_deg: tuple = ()
+    partial_verify_depth_scales: tuple = ()
+    partial_other_tolerance: float = 1.0
     verify_settle_m: float = 0.00025
     verify_settle_deg: float = 0.25
     verify_chunk_steps: int = 25
@@ -227,7 +238,7 @@ class PlanConfig:
             raise InvalidConfig(f"min_clearance_m must be in [0, 0.01] m; got {self.min_clearance_m}")
         if not 0 <= self.completion_margin_m <= 0.02:
             raise InvalidConfig(f"completion_margin_m must be in [0, 0.02] m; got {self.completion_margin_m}")
-        for name in ("verify_tolerance", "partial_verify_tolerance"):
+        for name in ("verify_tolerance", "partial_verify_tolerance", "partial_other_tolerance"):
             if not 0 < getattr(self, name) <= 1:
                 raise InvalidConfig(f"{name} must be in (0, 1]; got {getattr(self, name)}")
         if not (self.verify_settle_m >= 0 and self.verify_settle_deg >= 0):
@@ -238,6 +249,10 @@ class PlanConfig:
         if not (isinstance(rolls, (tuple, list)) and len(rolls) <= 8 and all(isinstance(r, (int, float)) and np.isfinite(r) for r in rolls)):
             raise InvalidConfig(f"partial_verify_rolls_deg must be a tuple of at most 8 angles in degrees; got {rolls!r}")
         object.__setattr__(self, "partial_verify_rolls_deg", tuple(float(r) for r in rolls))
+        scales = self.partial_verify_depth_scales
+        if not (isinstance(scales, (tuple, list)) and len(scales) <= 8 and all(isinstance(f, (int, float)) and 0.25 <= f <= 4 for f in scales)):
+            raise InvalidConfig(f"partial_verify_depth_scales must be a tuple of at most 8 factors in [0.25, 4]; got {scales!r}")
+        object.__setattr__(self, "partial_verify_depth_scales", tuple(float(f) for f in scales))
         if not 0 <= self.completion_carve_m <= 0.02:
             raise InvalidConfig(f"completion_carve_m must be in [0, 0.02] m; got {self.completion_carve_m}")
         if not self.completion_margin_reach_m > 0:
@@ -270,14 +285,15 @@ class PlanConfig:
         return dataclasses.replace(base, physics_steps_per_chunk=self.verify_chunk_steps, hold_chunks=max(1, round(hold_steps / self.verify_chunk_steps)),
                                    settle_m=self.verify_settle_m, settle_deg=self.verify_settle_deg)
 
-    def verification_judge_config(self, partial: bool = False):
+    def verification_judge_config(self, partial: bool = False, other: bool = False):
         """The JudgeConfig of verification: :meth:`settled_judge_config` at ``verify_tolerance``
-        (``partial_verify_tolerance`` for a completed single view, ``partial``) of the protocol's
-        limits, and ``verify_fields`` over it."""
+        (``partial_verify_tolerance`` for a completed single view, ``partial``;
+        ``partial_other_tolerance`` for the other guesses at its hidden side, ``other``) of the
+        protocol's limits, and ``verify_fields`` over it."""
         from optigrasp.evaluation.judge import JudgeConfig
 
         base = JudgeConfig()
-        share = self.partial_verify_tolerance if partial else self.verify_tolerance
+        share = self.partial_other_tolerance if other else self.partial_verify_tolerance if partial else self.verify_tolerance
         return dataclasses.replace(self.settled_judge_config(base), max_translation_m=share * base.max_translation_m,
                                    max_rotation_deg=share * base.max_rotation_deg, **dict(self.verify_fields))
 
@@ -330,14 +346,32 @@ def carve_view(pts: np.ndarray, observed: np.ndarray, tolerance_m: float) -> np.
     return pts[keep]
 
 
-def _carved_and_widened(completed: np.ndarray, observed: np.ndarray, config: "PlanConfig") -> np.ndarray:
-    """A completed view as the planner plans on it: carved (``completion_carve_m``), then moved out
-    where the view did not see (``completion_margin_m``; normals only: the geometry is built once,
-    from the widened points)."""
+def scale_hidden_depth(pts: np.ndarray, observed: np.ndarray, scale: float) -> np.ndarray:
+    """The points ``pts`` of a completed view (camera frame, z away from the camera) with their
+    depth behind the seen surface scaled by ``scale``: a point farther along z than the
+    ``observed`` point nearest it across the view (in x, y) moves along z to that point's depth
+    plus ``scale`` × its depth behind it. How deep an object reaches behind what the camera saw
+    is what one view tells least."""
+    from scipy.spatial import cKDTree
+
+    near_z = observed[cKDTree(observed[:, :2]).query(pts[:, :2])[1], 2]
+    behind = pts[:, 2] > near_z
+    out = pts.copy()
+    out[behind, 2] = near_z[behind] + scale * (pts[behind, 2] - near_z[behind])
+    return out
+
+
+def _carved_and_widened(completed: np.ndarray, observed: np.ndarray, config: "PlanConfig", depth_scale: float = 1.0) -> np.ndarray:
+    """A completed view as the planner plans on it: carved (``completion_carve_m``), its depth
+    behind the view scaled by ``depth_scale`` (1: as guessed), then moved out where the view did
+    not see (``completion_margin_m``; normals only: the geometry is built once, from the widened
+    points)."""
     from optigrasp.geometry import cloud_normals
 
     if config.completion_carve_m > 0:
         completed = carve_view(completed, observed, config.completion_carve_m)
+    if depth_scale != 1.0:
+        completed = scale_hidden_depth(completed, observed, depth_scale)
     if config.completion_margin_m > 0:
         completed = widen_uncertain(*cloud_normals(completed), observed, config.completion_margin_m, config.completion_margin_reach_m)
     return completed
@@ -518,8 +552,9 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     t0 = time.perf_counter()
     from optigrasp.geometry import ObjectGeometry
 
+    guessed = planned_on  # the completion as the network or the method gave it
     if completed:
-        planned_on = _carved_and_widened(planned_on, points, config)
+        planned_on = _carved_and_widened(guessed, points, config)
     geometry = ObjectGeometry.from_cloud(planned_on)
     lap("geometry", t0)
     say(f"geometry: {len(geometry.pieces)} convex pieces")
@@ -564,13 +599,14 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         from optigrasp.evaluation.judge import Judge
 
         judge = Judge(hand, geometry, config.verification_judge_config(partial=completed))
-        if completed and completion == "learned" and config.partial_verify_rolls_deg:
+        if completed:  # other guesses at the hidden side a verified grasp must also hold on
             t0 = time.perf_counter()
-            for roll in config.partial_verify_rolls_deg:
+            others = [_carved_and_widened(guessed, points, config, depth_scale=f) for f in config.partial_verify_depth_scales]
+            for roll in config.partial_verify_rolls_deg if completion == "learned" else ():
                 ca, sa = np.cos(np.radians(roll)), np.sin(np.radians(roll))
                 R = np.array([[ca, -sa, 0.0], [sa, ca, 0.0], [0.0, 0.0, 1.0]])  # about the viewing axis, z
-                other = _carved_and_widened(complete_view(points @ R.T, completion, seed=seed, model=completion_model) @ R, points, config)
-                also.append(Judge(hand, ObjectGeometry.from_cloud(other), config.verification_judge_config(partial=True)))
+                others.append(_carved_and_widened(complete_view(points @ R.T, completion, seed=seed, model=completion_model) @ R, points, config))
+            also = [Judge(hand, ObjectGeometry.from_cloud(o), config.verification_judge_config(partial=True, other=True)) for o in others]
             lap("geometry", t0)
     stages = _Stages(hand, nlp, judge, "learned" if refine == "learned" else "unrefined", workers, config.min_clearance_m, also)
     if refine.startswith("learned"):  # the learned steps run on all candidates at once (torch, batched)
@@ -604,7 +640,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         state["started"] += 1
         return state["candidates"].subset([state["started"] - 1])
 
-    parts, rows, iterations = [], {"status": [], "grip": [], "passed": [], "refined_ok": []}, []
+    parts, rows, iterations = [], {"status": [], "grip": [], "passed": [], "held_planned": [], "refined_ok": []}, []
     verified_pos, verified_quat, worker_seconds = [], [], [0.0, 0.0]  # the distinct verified grasps' wrists
     t_loop, outside = time.perf_counter(), seconds["prior"] + seconds["refine"]
     try:
@@ -613,6 +649,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
             rows["status"].append(shown)
             rows["grip"].append(grip)
             rows["passed"].append(passed)
+            rows["held_planned"].append(passed or shown.endswith("_elsewhere"))
             rows["refined_ok"].append(status == "ok")
             if its is not None:
                 iterations.append(its)
@@ -641,7 +678,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     if all_grasps is not None:  # every candidate's refined grasp, in order
         grip = np.array(rows["grip"])
         key_grip = np.where(np.isfinite(grip), grip, np.inf)
-        order = np.lexsort((key_grip, ~np.array(rows["refined_ok"]), ~np.array(rows["passed"])))
+        order = np.lexsort((key_grip, ~np.array(rows["refined_ok"]), ~np.array(rows["held_planned"]), ~np.array(rows["passed"])))
         keep = _distinct(order, all_grasps, config)[: int(num_grasps)]
         status = np.array(rows["status"], dtype=str)[keep] if keep else np.zeros(0, dtype=str)
         out = all_grasps.subset(np.array(keep, dtype=int))

@@ -112,7 +112,7 @@ def test_a_completed_view_is_verified_at_its_own_share_of_the_limits(box_cloud):
 def test_a_view_verified_on_other_guesses_at_its_hidden_side():
     """``partial_verify_rolls_deg``: a grasp verified on the completed view is verified only if it
     also holds on the completion of the view rolled about the viewing axis (here a bowl's view,
-    where one grasp does not); a roll of 0 (the same guess) changes nothing."""
+    where one grasp does not); a roll of 0 and a depth scale of 1 (the same guess) change nothing."""
     from optigrasp.evaluation.judge import Judge
     from optigrasp.geometry import ObjectGeometry, cloud_normals
     from optigrasp.objects import object_path
@@ -123,7 +123,7 @@ def test_a_view_verified_on_other_guesses_at_its_hidden_side():
     view = partial_view(trimesh.load(object_path("bowl_v00"), force="mesh"), seed=1)
     few = dict(candidates=2, extra_rounds=0, partial_verify_tolerance=1.0)
     base = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=PlanConfig(**few))
-    same = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=PlanConfig(partial_verify_rolls_deg=(0.0,), **few))
+    same = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=PlanConfig(partial_verify_rolls_deg=(0.0,), partial_verify_depth_scales=(1.0,), **few))
     assert same.status.tolist() == base.status.tolist() and "verified" in set(base.status)
     np.testing.assert_array_equal(same.wrist_pos, base.wrist_pos)
     rolled = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=PlanConfig(partial_verify_rolls_deg=(90.0,), **few))
@@ -138,6 +138,29 @@ def test_a_view_verified_on_other_guesses_at_its_hidden_side():
     assert "verified" in set(rolled.status) and "failed_dropped_elsewhere" in set(rolled.status)
     assert all(held for held, status in zip(holds, rolled.status) if status == "verified")
     assert not any(held for held, status in zip(holds, rolled.status) if status.endswith("_elsewhere"))
+    # verified first, then what held on the planned guess only, then the rest
+    tiers = [0 if status == "verified" else 1 if status.endswith("_elsewhere") else 2 for status in rolled.status]
+    assert tiers == sorted(tiers)
+
+
+def test_the_depth_behind_a_view_is_scaled_and_nothing_else():
+    """``scale_hidden_depth``: a completed point behind the seen surface keeps its place across the
+    view and its depth behind the surface is scaled; points on or before the surface do not move.
+    Bad factors for ``partial_verify_depth_scales`` are refused."""
+    from optigrasp.planner import PlanConfig, scale_hidden_depth
+
+    g = np.linspace(-0.02, 0.02, 21)
+    patch = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    patch = np.c_[patch, 0.001 * patch[:, 0] / 0.02]  # a slightly tilted surface, z = x / 20
+    pts = np.array([[0.02, 0.0, 0.031], [0.0, 0.0, -0.002], patch[5]])
+    out = scale_hidden_depth(pts, patch, 0.5)
+    np.testing.assert_allclose(out, [[0.02, 0.0, 0.001 + 0.5 * 0.03], pts[1], patch[5]])
+    np.testing.assert_array_equal(scale_hidden_depth(pts, patch, 1.0), pts)
+    for bad in ((0.1,), (float("nan"),), "0.8", tuple([1.0] * 9)):
+        with pytest.raises(InvalidConfig, match="partial_verify_depth_scales"):
+            PlanConfig(partial_verify_depth_scales=bad)
+    with pytest.raises(InvalidConfig, match="partial_other_tolerance"):
+        PlanConfig(partial_other_tolerance=0.0)
     with pytest.raises(InvalidConfig, match="partial_verify_rolls_deg"):
         PlanConfig(partial_verify_rolls_deg="90")
 
