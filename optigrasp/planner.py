@@ -168,8 +168,12 @@ class PlanConfig:
             for each factor the planned completion's points behind the seen surface (farther along
             the viewing axis than the observed point nearest them across it) are moved so that
             their depth behind it is scaled by the factor, then widened like the first; a grasp
-            must also hold on each, as for the rolls. Default ``()``: none (measured in
-            docs/completion.md).
+            must also hold on each, as for the rolls. Default (0.8, 1.2): single views held on the
+            true mesh 80.0 / 78.1 / 70.8 % of the time at seeds 0 / 1 / 2 against 73.5 / 73.1 /
+            66.5 % without on the 65 validation objects, 66.4 / 75.0 / 74.2 % against 58.6 / 69.5 /
+            67.2 % on 32 training objects (74.8 against 69.1 % pooled over 1,164 grasps), for
+            about twice the candidates and seconds per grasp; (0.8,) alone: 76.2 / 76.9 % at
+            1.3× the candidates (docs/completion.md). ``()``: none.
         partial_other_tolerance: ``verify_tolerance`` on those other guesses (rolls, depth
             scales). Default 1: the protocol's limits.
         verify_settle_m, verify_settle_deg: verification ends a push, as held, once the object has
@@ -215,7 +219,7 @@ class PlanConfig:
     verify_tolerance: float = 1.0
     partial_verify_tolerance: float = 0.4
     partial_verify_rolls_deg: tuple = ()
-    partial_verify_depth_scales: tuple = ()
+    partial_verify_depth_scales: tuple = (0.8, 1.2)
     partial_other_tolerance: float = 1.0
     verify_settle_m: float = 0.00025
     verify_settle_deg: float = 0.25

@@ -98,7 +98,7 @@ def test_a_completed_view_is_verified_at_its_own_share_of_the_limits(box_cloud):
     from optigrasp.views import partial_view
 
     view = partial_view(trimesh.load(object_path("box_v00"), force="mesh"), seed=1)
-    few = dict(candidates=1, extra_rounds=0)
+    few = dict(candidates=1, extra_rounds=0, partial_verify_depth_scales=())  # the planned guess alone
     loose = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=optigrasp.PlanConfig(partial_verify_tolerance=1.0, **few))
     strict = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=optigrasp.PlanConfig(partial_verify_tolerance=0.001, **few))
     assert loose.meta["view"]["completed"] and "verified" in set(loose.status)
@@ -109,37 +109,44 @@ def test_a_completed_view_is_verified_at_its_own_share_of_the_limits(box_cloud):
         optigrasp.PlanConfig(partial_verify_tolerance=1.5)
 
 
-def test_a_view_verified_on_other_guesses_at_its_hidden_side():
-    """``partial_verify_rolls_deg``: a grasp verified on the completed view is verified only if it
-    also holds on the completion of the view rolled about the viewing axis (here a bowl's view,
-    where one grasp does not); a roll of 0 and a depth scale of 1 (the same guess) change nothing."""
+@pytest.mark.parametrize("others", [dict(partial_verify_rolls_deg=(90.0,)), dict(partial_verify_depth_scales=(0.8, 1.2))])
+def test_a_view_verified_on_other_guesses_at_its_hidden_side(others):
+    """A grasp verified on the completed view is verified only if it also holds on each other guess
+    at the hidden side: the completion of the view rolled about the viewing axis
+    (``partial_verify_rolls_deg``), the completion with its depth behind the view scaled
+    (``partial_verify_depth_scales``); here a bowl's view, where a grasp does not. A roll of 0 and
+    a depth scale of 1 (the same guess) change nothing."""
     from optigrasp.evaluation.judge import Judge
-    from optigrasp.geometry import ObjectGeometry, cloud_normals
+    from optigrasp.geometry import ObjectGeometry
     from optigrasp.objects import object_path
-    from optigrasp.planner import PlanConfig, carve_view, widen_uncertain
+    from optigrasp.planner import PlanConfig, _carved_and_widened
     from optigrasp.prior.completion import complete_view, load_completion
     from optigrasp.views import partial_view
 
     view = partial_view(trimesh.load(object_path("bowl_v00"), force="mesh"), seed=1)
-    few = dict(candidates=2, extra_rounds=0, partial_verify_tolerance=1.0)
-    base = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=PlanConfig(**few))
-    same = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=PlanConfig(partial_verify_rolls_deg=(0.0,), partial_verify_depth_scales=(1.0,), **few))
-    assert same.status.tolist() == base.status.tolist() and "verified" in set(base.status)
-    np.testing.assert_array_equal(same.wrist_pos, base.wrist_pos)
-    rolled = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=PlanConfig(partial_verify_rolls_deg=(90.0,), **few))
-    # the rolled guess, built here as the planner builds it: every grasp verified holds on it
-    config = PlanConfig(**few)
-    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-    other = complete_view(view.points @ R.T, "learned", seed=0, model=load_completion(None)) @ R
-    other = carve_view(other, view.points, config.completion_carve_m)
-    other = widen_uncertain(*cloud_normals(other), view.points, config.completion_margin_m, config.completion_margin_reach_m)
-    judge = Judge(optigrasp.load_hand("allegro"), ObjectGeometry.from_cloud(other), config.verification_judge_config(partial=True))
-    holds = [bool(judge.rows(rolled.subset([i]), metrics=False)[0]["success"]) for i in range(len(rolled))]
-    assert "verified" in set(rolled.status) and "failed_dropped_elsewhere" in set(rolled.status)
-    assert all(held for held, status in zip(holds, rolled.status) if status == "verified")
-    assert not any(held for held, status in zip(holds, rolled.status) if status.endswith("_elsewhere"))
+    few = dict(candidates=2, extra_rounds=0, partial_verify_tolerance=1.0, partial_verify_depth_scales=())
+    if "partial_verify_rolls_deg" in others:
+        base = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=PlanConfig(**few))
+        same = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0,
+                                    config=PlanConfig(**{**few, "partial_verify_rolls_deg": (0.0,), "partial_verify_depth_scales": (1.0,)}))
+        assert same.status.tolist() == base.status.tolist() and "verified" in set(base.status)
+        np.testing.assert_array_equal(same.wrist_pos, base.wrist_pos)
+    config = PlanConfig(**{**few, **others})
+    planned = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=config)
+    # the other guesses, built here as the planner builds them: every grasp verified holds on each
+    model = load_completion(None)
+    guesses = [_carved_and_widened(complete_view(view.points, "learned", seed=0, model=model), view.points, config, depth_scale=f)
+               for f in config.partial_verify_depth_scales]
+    for roll in config.partial_verify_rolls_deg:
+        R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]) if roll == 90 else None
+        guesses.append(_carved_and_widened(complete_view(view.points @ R.T, "learned", seed=0, model=model) @ R, view.points, config))
+    judges = [Judge(optigrasp.load_hand("allegro"), ObjectGeometry.from_cloud(g), config.verification_judge_config(partial=True, other=True)) for g in guesses]
+    holds = [all(j.rows(planned.subset([i]), metrics=False)[0]["success"] for j in judges) for i in range(len(planned))]
+    assert "verified" in set(planned.status) and "failed_dropped_elsewhere" in set(planned.status)
+    assert all(held for held, status in zip(holds, planned.status) if status == "verified")
+    assert not any(held for held, status in zip(holds, planned.status) if status.endswith("_elsewhere"))
     # verified first, then what held on the planned guess only, then the rest
-    tiers = [0 if status == "verified" else 1 if status.endswith("_elsewhere") else 2 for status in rolled.status]
+    tiers = [0 if status == "verified" else 1 if status.endswith("_elsewhere") else 2 for status in planned.status]
     assert tiers == sorted(tiers)
 
 
