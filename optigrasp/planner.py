@@ -168,7 +168,8 @@ class PlanConfig:
             for each factor the planned completion's points behind the seen surface (farther along
             the viewing axis than the observed point nearest them across it) are moved so that
             their depth behind it is scaled by the factor, then widened like the first; a grasp
-            must also hold on each, as for the rolls. Default (0.8, 1.2): single views held on the
+            must also hold on each, as for the rolls, in the order given (a grasp stops at the first
+            it fails on: the deeper guess, which fails more, goes first). Default (1.2, 0.8): single views held on the
             true mesh 80.0 / 78.1 / 70.8 % of the time at seeds 0 / 1 / 2 against 73.5 / 73.1 /
             66.5 % without on the 65 validation objects, 66.4 / 75.0 / 74.2 % against 58.6 / 69.5 /
             67.2 % on 32 training objects (74.8 against 69.1 % pooled over 1,164 grasps), for
@@ -219,7 +220,7 @@ class PlanConfig:
     verify_tolerance: float = 1.0
     partial_verify_tolerance: float = 0.4
     partial_verify_rolls_deg: tuple = ()
-    partial_verify_depth_scales: tuple = (0.8, 1.2)
+    partial_verify_depth_scales: tuple = (1.2, 0.8)
     partial_other_tolerance: float = 1.0
     verify_settle_m: float = 0.00025
     verify_settle_deg: float = 0.25

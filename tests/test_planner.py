@@ -148,6 +148,9 @@ def test_a_view_verified_on_other_guesses_at_its_hidden_side(others):
     # verified first, then what held on the planned guess only, then the rest
     tiers = [0 if status == "verified" else 1 if status.endswith("_elsewhere") else 2 for status in planned.status]
     assert tiers == sorted(tiers)
+    if "partial_verify_depth_scales" in others:  # the order of the guesses changes the work, not the grasps
+        reverse = PlanConfig(**{**few, "partial_verify_depth_scales": others["partial_verify_depth_scales"][::-1]})
+        np.testing.assert_array_equal(optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=reverse).wrist_pos, planned.wrist_pos)
 
 
 def test_the_depth_behind_a_view_is_scaled_and_nothing_else():
