@@ -250,14 +250,13 @@ class PlanConfig:
             raise InvalidConfig("verify_settle_m and verify_settle_deg must be >= 0")
         if not (isinstance(self.verify_chunk_steps, int) and 1 <= self.verify_chunk_steps <= 500):
             raise InvalidConfig(f"verify_chunk_steps must be an integer in [1, 500]; got {self.verify_chunk_steps!r}")
-        rolls = self.partial_verify_rolls_deg
-        if not (isinstance(rolls, (tuple, list)) and len(rolls) <= 8 and all(isinstance(r, (int, float)) and np.isfinite(r) for r in rolls)):
-            raise InvalidConfig(f"partial_verify_rolls_deg must be a tuple of at most 8 angles in degrees; got {rolls!r}")
-        object.__setattr__(self, "partial_verify_rolls_deg", tuple(float(r) for r in rolls))
-        scales = self.partial_verify_depth_scales
-        if not (isinstance(scales, (tuple, list)) and len(scales) <= 8 and all(isinstance(f, (int, float)) and 0.25 <= f <= 4 for f in scales)):
-            raise InvalidConfig(f"partial_verify_depth_scales must be a tuple of at most 8 factors in [0.25, 4]; got {scales!r}")
-        object.__setattr__(self, "partial_verify_depth_scales", tuple(float(f) for f in scales))
+        for name, what, low, high in (("partial_verify_rolls_deg", "angles in degrees", -np.inf, np.inf),
+                                      ("partial_verify_depth_scales", "factors in [0.25, 4]", 0.25, 4.0)):
+            values = getattr(self, name)
+            if not (isinstance(values, (tuple, list)) and len(values) <= 8
+                    and all(isinstance(v, (int, float)) and np.isfinite(v) and low <= v <= high for v in values)):
+                raise InvalidConfig(f"{name} must be a tuple of at most 8 {what}; got {values!r}")
+            object.__setattr__(self, name, tuple(float(v) for v in values))
         if not 0 <= self.completion_carve_m <= 0.02:
             raise InvalidConfig(f"completion_carve_m must be in [0, 0.02] m; got {self.completion_carve_m}")
         if not self.completion_margin_reach_m > 0:
@@ -602,14 +601,14 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         nlp = Refiner(hand, geometry, RefineConfig.for_hand(hand, fields))
     if verify == "mujoco":
         from optigrasp.evaluation.judge import Judge
+        from optigrasp.rotations import rotvec_to_matrix
 
         judge = Judge(hand, geometry, config.verification_judge_config(partial=completed))
         if completed:  # other guesses at the hidden side a verified grasp must also hold on
             t0 = time.perf_counter()
             others = [_carved_and_widened(guessed, points, config, depth_scale=f) for f in config.partial_verify_depth_scales]
             for roll in config.partial_verify_rolls_deg if completion == "learned" else ():
-                ca, sa = np.cos(np.radians(roll)), np.sin(np.radians(roll))
-                R = np.array([[ca, -sa, 0.0], [sa, ca, 0.0], [0.0, 0.0, 1.0]])  # about the viewing axis, z
+                R = rotvec_to_matrix(np.array([0.0, 0.0, np.radians(roll)]))  # about the viewing axis, z
                 others.append(_carved_and_widened(complete_view(points @ R.T, completion, seed=seed, model=completion_model) @ R, points, config))
             also = [Judge(hand, ObjectGeometry.from_cloud(o), config.verification_judge_config(partial=True, other=True)) for o in others]
             lap("geometry", t0)

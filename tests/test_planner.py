@@ -138,7 +138,8 @@ def test_a_view_verified_on_other_guesses_at_its_hidden_side(others):
     guesses = [_carved_and_widened(complete_view(view.points, "learned", seed=0, model=model), view.points, config, depth_scale=f)
                for f in config.partial_verify_depth_scales]
     for roll in config.partial_verify_rolls_deg:
-        R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]) if roll == 90 else None
+        c, s = np.cos(np.radians(roll)), np.sin(np.radians(roll))
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         guesses.append(_carved_and_widened(complete_view(view.points @ R.T, "learned", seed=0, model=model) @ R, view.points, config))
     judges = [Judge(optigrasp.load_hand("allegro"), ObjectGeometry.from_cloud(g), config.verification_judge_config(partial=True, other=True)) for g in guesses]
     holds = [all(j.rows(planned.subset([i]), metrics=False)[0]["success"] for j in judges) for i in range(len(planned))]
