@@ -100,6 +100,18 @@ class PlanConfig:
             complete clouds; on single views of 32 training objects from 49.2 % to 61.7 %; 6 N
             and 10 N did as well, 15 N worse (fingers slam; docs/planner.md). ``refine()`` on a
             true mesh keeps 3 N (there 8 N gave no gain: 73.3 % against 75.4 %, bench_prior.py).
+        complete_refine_fields: RefineConfig fields over ``refine_fields`` for a complete cloud
+            whose grasps are verified (``verify="mujoco"``), as (name, value) pairs. Default: no
+            repair solve (``repair_residual`` 0). ``refine()`` alone needs the repair, a second
+            solve with the wrench term for a grasp whose grip does not balance (62.1 against
+            54.0 % judged, docs/refinement.md); a verified plan replaces a candidate that fails
+            instead, and without the repair a candidate's refinement took 0.090 s against 0.142 s
+            (seed 1 below). Complete clouds of the 65 validation objects held on the true
+            mesh 91.2 / 90.4 % of the time at seeds 0 / 1 against 91.5 / 91.5 % with it, of 32
+            training objects 90.6 % against 89.8 % (90.7 against 91.2 % pooled over 648 grasps,
+            98.5 against 98.9 % within 1 mm of the true mesh), in 16–23 % less time per grasp;
+            LEAP 91.7 against 94.4 % (one grasp of 36) in 4 % less, Shadow the same grasps. Single
+            views keep the repair (without it 75.4 % against 80.0 %, seed 0: docs/planner.md).
         partial_clearance_m: ``grasp_clearance_m`` for a completed single view. Default 1.5 mm
             (the completion's error, ~3 mm Chamfer, already keeps many hidden-side contacts off the
             true surface, and a wide clearance adds to it; complete clouds take the same 1.5 mm). With
@@ -211,6 +223,7 @@ class PlanConfig:
     duplicate_m: float = 0.01
     duplicate_deg: float = 15.0
     refine_fields: tuple = (("grasp_clearance_m", 0.0015), ("squeeze_force_n", 8.0))
+    complete_refine_fields: tuple = (("repair_residual", 0.0),)
     partial_clearance_m: float = 0.0015
     completion_margin_m: float = 0.0015
     completion_margin_reach_m: float = 0.02
@@ -268,8 +281,10 @@ class PlanConfig:
                 object.__setattr__(self, name, str(getattr(self, name)))
         from optigrasp.solvers.config import RefineConfig
 
-        object.__setattr__(self, "refine_fields", tuple((str(k), v) for k, v in dict(self.refine_fields).items()))
+        for name in ("refine_fields", "complete_refine_fields"):
+            object.__setattr__(self, name, tuple((str(k), v) for k, v in dict(getattr(self, name)).items()))
         RefineConfig.from_dict(dict(self.refine_fields))  # a bad field fails here, before any work
+        RefineConfig.from_dict({**dict(self.refine_fields), **dict(self.complete_refine_fields)})
         object.__setattr__(self, "verify_fields", tuple((str(k), tuple(v) if isinstance(v, list) else v) for k, v in dict(self.verify_fields).items()))
         if self.verify_fields:
             from optigrasp.evaluation.judge import JudgeConfig
@@ -589,7 +604,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         from optigrasp.prior.refine_net import LearnedRefiner, shipped_refiner
 
         refiner = shipped_refiner(hand) if config.refine_checkpoint is None else LearnedRefiner.load(hand, config.refine_checkpoint)
-    nlp = judge = None
+    nlp = judge = used_fields = None
     also = []
     if refine.endswith("nlp"):
         from optigrasp.solvers.config import RefineConfig
@@ -598,7 +613,10 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         fields = dict(config.refine_fields)
         if completed:
             fields["grasp_clearance_m"] = config.partial_clearance_m
+        elif verify == "mujoco":
+            fields.update(config.complete_refine_fields)
         nlp = Refiner(hand, geometry, RefineConfig.for_hand(hand, fields))
+        used_fields = fields
     if verify == "mujoco":
         from optigrasp.evaluation.judge import Judge
         from optigrasp.rotations import rotvec_to_matrix
@@ -696,7 +714,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     meta = {
         "producer": "plan_grasp", "hand": hand.name, "seed": int(seed), "num_grasps": int(num_grasps),
         "prior": prior, "refine": refine, "completion": view_info["completion"], "verify": verify, "workers": int(workers), "time_budget_s": time_budget_s,
-        "view": view_info, "config": dataclasses.asdict(config), "seconds": {**seconds, "total": total},
+        "view": view_info, "config": dataclasses.asdict(config), "refine_fields": used_fields, "seconds": {**seconds, "total": total},
         "candidates": int(len(candidates)), "prior_rounds": rounds + 1, "candidates_processed": int(done), "verified_distinct": int(verified),
         "ipopt_iterations_mean": float(np.mean(iterations)) if iterations else None,
         "cloud_points": int(len(points)), "provenance": provenance(),

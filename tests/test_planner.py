@@ -189,6 +189,39 @@ def test_more_candidates_are_drawn_while_too_few_are_verified(box_cloud):
         optigrasp.PlanConfig(extra_rounds=-1)
 
 
+def test_a_verified_complete_cloud_is_refined_without_the_repair(box_cloud, monkeypatch):
+    """``complete_refine_fields`` (no repair solve) reaches the NLP of a verified complete cloud,
+    and only there: an unverified plan and a single view keep the hand's repair."""
+    from optigrasp.objects import object_path
+    from optigrasp.solvers import refine as refine_module
+    from optigrasp.solvers.config import RefineConfig
+    from optigrasp.views import partial_view
+
+    seen = []
+    original = refine_module.Refiner.__init__
+
+    def spy(self, hand, obj, config=None, *args, **kwargs):
+        seen.append(config)
+        original(self, hand, obj, config, *args, **kwargs)
+
+    monkeypatch.setattr(refine_module.Refiner, "__init__", spy)
+    few = optigrasp.PlanConfig(candidates=1, extra_rounds=0, partial_verify_depth_scales=())
+    hand_default = RefineConfig.for_hand(optigrasp.load_hand("allegro")).repair_residual
+    assert hand_default > 0
+    verified = optigrasp.plan_grasp(box_cloud, num_grasps=1, seed=0, config=few)
+    assert seen[-1].repair_residual == 0.0 and verified.meta["refine_fields"]["repair_residual"] == 0.0
+    unverified = optigrasp.plan_grasp(box_cloud, num_grasps=1, seed=0, verify=None, config=few)
+    assert seen[-1].repair_residual == hand_default and "repair_residual" not in unverified.meta["refine_fields"]
+    view = partial_view(trimesh.load(object_path("box_v00"), force="mesh"), seed=1)
+    optigrasp.plan_grasp(view.points, num_grasps=1, seed=0, config=few)
+    assert seen[-1].repair_residual == hand_default
+    kept = optigrasp.plan_grasp(box_cloud, num_grasps=1, seed=0, config=optigrasp.PlanConfig(candidates=1, extra_rounds=0, complete_refine_fields=()))
+    assert seen[-1].repair_residual == hand_default and kept.meta["refine_fields"]["squeeze_force_n"] == 8.0
+    with pytest.raises(InvalidConfig, match="repair_residual"):
+        optigrasp.PlanConfig(complete_refine_fields=(("repair_residual", -1.0),))
+    assert optigrasp.plan_grasp(box_cloud, num_grasps=1, seed=0, refine="none", verify=None).meta["refine_fields"] is None
+
+
 def test_grasps_closer_than_the_minimum_clearance_are_not_kept_as_ok(box_cloud):
     """``min_clearance_m``: a refined grasp whose posture comes closer than this to the cloud's
     geometry is ``too_close`` (not replayed, ranked below the ok ones)."""
