@@ -106,12 +106,13 @@ class PlanConfig:
             solve with the wrench term for a grasp whose grip does not balance (62.1 against
             54.0 % judged, docs/refinement.md); a verified plan replaces a candidate that fails
             instead, and without the repair a candidate's refinement took 0.090 s against 0.142 s
-            (seed 1 below). Complete clouds of the 65 validation objects held on the true
-            mesh 91.2 / 90.4 % of the time at seeds 0 / 1 against 91.5 / 91.5 % with it, of 32
-            training objects 90.6 % against 89.8 % (90.7 against 91.2 % pooled over 648 grasps,
-            98.5 against 98.9 % within 1 mm of the true mesh), in 16–23 % less time per grasp;
-            LEAP 91.7 against 94.4 % (one grasp of 36) in 4 % less, Shadow the same grasps. Single
-            views keep the repair (without it 75.4 % against 80.0 %, seed 0: docs/planner.md).
+            (the 65 validation objects, seed 1). Complete clouds of the 65 validation objects
+            held on the true mesh 91.2 / 90.4 / 89.2 % of the time at seeds 0 / 1 / 2 against
+            91.5 / 91.5 / 88.1 % with it, of 32 training objects 90.6 % against 89.8 % (90.3 %
+            either way pooled over 908 grasps, 98.6 against 98.9 % within 1 mm of the true mesh),
+            in 16–23 % less time per grasp; LEAP 91.7 against 94.4 % (one grasp of 36) in 4 %
+            less, Shadow the same grasps. Single views keep the repair (without it 75.4 % against
+            80.0 %, seed 0: docs/planner.md).
         partial_clearance_m: ``grasp_clearance_m`` for a completed single view. Default 1.5 mm
             (the completion's error, ~3 mm Chamfer, already keeps many hidden-side contacts off the
             true surface, and a wide clearance adds to it; complete clouds take the same 1.5 mm). With
