@@ -111,8 +111,8 @@ class PlanConfig:
             91.5 / 91.5 / 88.1 % with it, of 32 training objects 90.6 % against 89.8 % (90.3 %
             either way pooled over 908 grasps, 98.6 against 98.9 % within 1 mm of the true mesh),
             in 16–23 % less time per grasp; LEAP 91.7 against 94.4 % (one grasp of 36) in 4 %
-            less, Shadow the same grasps. Single views keep the repair (without it 75.4 % against
-            80.0 %, seed 0: docs/planner.md).
+            less, Shadow the same grasps. Single views keep the repair (without it 74.1 against
+            76.5 % pooled over 648 grasps: docs/planner.md).
         partial_clearance_m: ``grasp_clearance_m`` for a completed single view. Default 1.5 mm
             (the completion's error, ~3 mm Chamfer, already keeps many hidden-side contacts off the
             true surface, and a wide clearance adds to it; complete clouds take the same 1.5 mm). With
