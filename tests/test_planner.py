@@ -14,7 +14,7 @@ import trimesh
 import optigrasp
 from optigrasp.cloud_io import read_cloud
 from optigrasp.errors import InvalidCheckpoint, InvalidConfig, InvalidPointCloud, UnknownHand
-from optigrasp.rotations import quat_to_matrix, random_quat
+from optigrasp.rotations import quat_to_matrix, random_quat, rotvec_to_matrix
 
 
 @pytest.fixture(scope="module")
@@ -138,8 +138,7 @@ def test_a_view_verified_on_other_guesses_at_its_hidden_side(others):
     guesses = [_carved_and_widened(complete_view(view.points, "learned", seed=0, model=model), view.points, config, depth_scale=f)
                for f in config.partial_verify_depth_scales]
     for roll in config.partial_verify_rolls_deg:
-        c, s = np.cos(np.radians(roll)), np.sin(np.radians(roll))
-        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        R = rotvec_to_matrix(np.array([0.0, 0.0, np.radians(roll)]))  # about the viewing axis, z
         guesses.append(_carved_and_widened(complete_view(view.points @ R.T, "learned", seed=0, model=model) @ R, view.points, config))
     judges = [Judge(optigrasp.load_hand("allegro"), ObjectGeometry.from_cloud(g), config.verification_judge_config(partial=True, other=True)) for g in guesses]
     holds = [all(j.rows(planned.subset([i]), metrics=False)[0]["success"] for j in judges) for i in range(len(planned))]
