@@ -475,8 +475,23 @@ def _cached_problem(hand_name: str, xml_path: str, config: RefineConfig) -> Refi
     return RefineProblem(load_hand(hand_name), config)
 
 
+# RefineConfig fields that neither the problem (its functions, bounds and IPOPT options) nor its
+# linearization read: the outer loop's limits, the repair's trigger and limits, the pregrasp's
+# and the squeeze's settings, all read from the Refiner's own config. Configurations that differ
+# only in these share one problem (tests/test_solvers.py checks the list against the sources):
+# building one takes about a second even when its compiled functions are on disk.
+RUNTIME_FIELDS = ("max_outer", "max_outer_recovery", "pregrasp_path_checks", "pregrasp_tries", "repair_lambda_wrench", "repair_max_outer",
+                  "repair_max_outer_recovery", "repair_residual", "retreat_tries", "squeeze", "squeeze_cone_edges", "squeeze_contact_gap_m",
+                  "squeeze_force_n", "squeeze_friction", "squeeze_kp", "squeeze_regularization", "squeeze_search_rad", "squeeze_search_steps",
+                  "squeeze_sync_ratio", "squeeze_touch_m", "step_tolerance")
+
+
 def _problem(hand, config: RefineConfig) -> RefineProblem:
-    return _cached_problem(hand.name, str(hand.xml_path), config)
+    """The cached problem of ``hand`` for ``config`` (its config: ``config`` with the
+    :data:`RUNTIME_FIELDS` at their defaults)."""
+    default = RefineConfig()
+    shared = dataclasses.replace(config, **{name: getattr(default, name) for name in RUNTIME_FIELDS})
+    return _cached_problem(hand.name, str(hand.xml_path), shared)
 
 
 def _result(hand, rows: list[dict], config: RefineConfig, meta: dict | None = None) -> RefineResult:

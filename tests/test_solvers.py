@@ -801,6 +801,29 @@ def test_a_refinement_without_config_runs_the_hand_defaults():
     assert Refiner(hand, obj, problem=problem).config is problem.config
 
 
+def test_configurations_that_differ_only_at_run_time_share_one_problem(box):
+    """The fields of RUNTIME_FIELDS are read by the Refiner alone (never by the problem or its
+    linearization, checked in their sources), so Refiners that differ only in them share the
+    cached problem; any other field gets a problem of its own."""
+    import inspect
+    import re
+
+    from optigrasp.solvers import linearize, problem, refine as refine_module
+
+    names = {f.name for f in dataclasses.fields(RefineConfig)}
+    assert set(refine_module.RUNTIME_FIELDS) <= names
+    source = inspect.getsource(problem) + inspect.getsource(linearize)
+    read = {n for n in names if re.search(rf"\b(cfg|config)\.{n}\b", source)}
+    assert not read & set(refine_module.RUNTIME_FIELDS)
+    assert names - read == set(refine_module.RUNTIME_FIELDS)  # a new field is sorted in one way or the other
+    hand = load_hand("allegro")
+    base = RefineConfig.for_hand(hand)
+    other = dataclasses.replace(base, repair_residual=0.0, squeeze_force_n=8.0, max_outer=base.max_outer + 1)
+    a, b = Refiner(hand, box, base), Refiner(hand, box, other)
+    assert a.problem is b.problem and b.config is other
+    assert Refiner(hand, box, dataclasses.replace(base, grasp_clearance_m=0.0015)).problem is not a.problem
+
+
 def json_roundtrip(d):
     import json
 
