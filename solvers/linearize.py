@@ -255,22 +255,30 @@ class Linearizer:
                 continue
             geom = hand.geoms[gi]
             Tb = body_T[geom.body]
+            R, o = Tb[:3, :3], Tb[:3, 3]
             keys = pr.key_points[gi]
-            keys_world = keys @ Tb[:3, :3].T + Tb[:3, 3]
+            keys_world = keys @ R.T + o
             # per pair one block of rows: its witness point, then the geom's key points
-            v, pt = np.empty((len(pairs), len(keys) + 1)), np.empty((len(pairs), len(keys) + 1, 3))
-            nm, of = np.empty((len(pairs), len(keys) + 1, 3)), np.empty((len(pairs), len(keys) + 1))
-            for j, (d, p1, p2, n) in enumerate(pairs):
-                nrm = -n  # from the piece to the geom
-                base = float(nrm @ p2)
-                off = base + float(pr.key_radius[gi])
-                v[j, 0], v[j, 1:] = d, keys_world @ nrm - off
-                pt[j, 0], pt[j, 1:] = Tb[:3, :3].T @ (p1 - Tb[:3, 3]), keys
-                nm[j] = nrm
-                of[j, 0], of[j, 1:] = base, off
+            d = np.array([r[0] for r in pairs])
+            p1, p2 = np.array([r[1] for r in pairs]), np.array([r[2] for r in pairs])
+            nrm = -np.array([r[3] for r in pairs])  # from the piece to the geom
+            # the products written out, and one matrix-vector product per pair below: the same
+            # floating-point operations as per pair (BLAS sums in another order, which reorders
+            # rows of equal value and so which planes enter the NLP)
+            base = nrm[:, 0] * p2[:, 0] + nrm[:, 1] * p2[:, 1] + nrm[:, 2] * p2[:, 2]
+            off = base + float(pr.key_radius[gi])
+            P, K = len(pairs), len(keys)
+            v, pt = np.empty((P, K + 1)), np.empty((P, K + 1, 3))
+            v[:, 0] = d
+            for j in range(P):
+                v[j, 1:] = keys_world @ nrm[j] - off[j]
+            rel = p1 - o  # the witness points in the link's frame, Rᵀ (p − o)
+            pt[:, 0], pt[:, 1:] = rel[:, 0:1] * R[0] + rel[:, 1:2] * R[1] + rel[:, 2:3] * R[2], keys
+            of = np.empty((P, K + 1))
+            of[:, 0], of[:, 1:] = base, off[:, None]
             value.append(v.ravel())
             point.append(pt.reshape(-1, 3))
-            normal.append(nm.reshape(-1, 3))
+            normal.append(np.repeat(nrm, K + 1, axis=0))
             offset.append(of.ravel())
             body.append(np.full(v.size, geom.body))
         pen_point = np.zeros((C, 3))
@@ -279,21 +287,17 @@ class Linearizer:
             value, body, point = np.concatenate(value), np.concatenate(body), np.concatenate(point)
             normal, offset = np.concatenate(normal), np.concatenate(offset)
             order = np.argsort(value, kind="stable")  # most critical rows first
-            rows_of: dict[int, list[int]] = {}  # per link its rows, most critical first
-            for r, b in zip(order.tolist(), body[order].tolist()):
-                rows_of.setdefault(b, []).append(r)
-            # the duplicate test below reads points and normals as Python floats: it runs on
-            # every row a link considers, where numpy's per-call cost would dominate
-            points_l, normals_l, cos = point.tolist(), normal.tolist(), cfg.plane_dedup_cos
+            body_order, cos = body[order], cfg.plane_dedup_cos
             for b, slots in self._slots.items():  # each link fills its own slots, in that order
                 slots = list(slots)
                 chosen = []  # (point, normal) in the link's slots
-                for r in rows_of.get(b, ()):
+                for r in order[body_order == b].tolist():  # the link's rows, most critical first
                     if not slots:
                         break
                     # a link touching many small pieces gets nearly parallel planes for the same
-                    # point (within 0.1 mm): the first, the strictest here, stands for them all
-                    pt_r, nm_r = points_l[r], normals_l[r]
+                    # point (within 0.1 mm): the first, the strictest here, stands for them all;
+                    # the test reads Python floats (numpy's per-call cost would dominate)
+                    pt_r, nm_r = point[r].tolist(), normal[r].tolist()
                     if any(nm_r[0] * n2[0] + nm_r[1] * n2[1] + nm_r[2] * n2[2] > cos
                            and (pt_r[0] - p2[0]) ** 2 + (pt_r[1] - p2[1]) ** 2 + (pt_r[2] - p2[2]) ** 2 < 1e-8 for p2, n2 in chosen):
                         continue
