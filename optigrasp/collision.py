@@ -90,17 +90,18 @@ def signed_distance(shape1, T1, shape2, T2, tolerance: float = 1e-8):
     −DBL_MAX with witness points near ±1e307. Such a result is computed again with the shapes in
     the other order (that pair: −2.2779 mm), then at a 100× looser tolerance (−2.2776 mm).
     """
-    res = coal.DistanceResult()
     T1, T2 = coal_transform(T1), coal_transform(T2)
+    res = _result()
     d = coal.distance(shape1, T1, shape2, T2, _request(tolerance), res)
     if _epa_failed(d):
         res = coal.DistanceResult()
         d = coal.distance(shape2, T2, shape1, T1, _request(tolerance), res)
         if not _epa_failed(d):
-            return float(d), np.array(res.getNearestPoint2()), np.array(res.getNearestPoint1()), -np.array(res.normal)
+            return float(d), res.getNearestPoint2(), res.getNearestPoint1(), -res.normal
         res = coal.DistanceResult()
         d = coal.distance(shape1, T1, shape2, T2, _request(100 * tolerance), res)
-    return float(d), np.array(res.getNearestPoint1()), np.array(res.getNearestPoint2()), np.array(res.normal)
+    # the nearest points come back as new arrays, the normal as a view of the result (reused)
+    return float(d), res.getNearestPoint1(), res.getNearestPoint2(), res.normal.copy()
 
 
 def _epa_failed(d: float) -> bool:
@@ -108,19 +109,33 @@ def _epa_failed(d: float) -> bool:
     return not abs(d) < 1e3
 
 
-_RESULT = threading.local()  # one reusable DistanceResult per thread, for signed_distance_value
+_RESULT = threading.local()  # one reusable DistanceResult per thread
+
+
+def _result() -> coal.DistanceResult:
+    """This thread's DistanceResult, cleared (coal keeps the smallest distance a result has
+    seen): reusing one saves a third of a short query's overhead, which counts in loops of
+    thousands of queries."""
+    res = getattr(_RESULT, "res", None)
+    if res is None:
+        res = _RESULT.res = coal.DistanceResult()
+    res.clear()
+    return res
 
 
 def signed_distance_value(shape1, T1, shape2, T2, tolerance: float = 1e-8) -> float:
     """The distance of :func:`signed_distance` alone (the same value), without the witness
-    points: a reused (cleared) result object saves half the call's overhead, which counts in
-    loops of thousands of queries."""
+    points. The refinement makes hundreds of thousands of these queries per plan: the helpers
+    are inlined here (their calls cost as much as a short query)."""
     res = getattr(_RESULT, "res", None)
     if res is None:
         res = _RESULT.res = coal.DistanceResult()
-    res.clear()  # coal keeps the smallest distance a result has seen
-    d = float(coal.distance(shape1, coal_transform(T1), shape2, coal_transform(T2), _request(tolerance), res))
-    return signed_distance(shape1, T1, shape2, T2, tolerance)[0] if _epa_failed(d) else d
+    res.clear()
+    req = _REQUESTS.get(tolerance) or _request(tolerance)
+    T1c = T1 if type(T1) is coal.Transform3s else coal_transform(T1)
+    T2c = T2 if type(T2) is coal.Transform3s else coal_transform(T2)
+    d = float(coal.distance(shape1, T1c, shape2, T2c, req, res))
+    return d if abs(d) < 1e3 else signed_distance(shape1, T1, shape2, T2, tolerance)[0]  # EPA failed (see _epa_failed)
 
 
 def _request(tolerance: float) -> coal.DistanceRequest:

@@ -123,3 +123,17 @@ def test_a_failed_epa_is_computed_again():
     assert signed_distance_value(cylinder, T, piece.shape, np.eye(4)) == d
     back, q2, q1, m = signed_distance(piece.shape, np.eye(4), cylinder, T)
     assert back == pytest.approx(d, abs=1e-6)
+
+
+def test_results_of_successive_queries_are_independent():
+    """The query object is reused from call to call: what a call returned must not change with
+    the next one (coal hands out its normal as a view of the result)."""
+    sphere, box = coal.Sphere(0.01), coal.Box(0.02, 0.02, 0.02)
+    at = lambda x, y: coal.Transform3s(np.eye(3), np.array([x, y, 0.0]))  # noqa: E731
+    d1, p1, q1, n1 = signed_distance(sphere, at(0.05, 0.0), box, coal.Transform3s())
+    kept = [p1.copy(), q1.copy(), n1.copy()]
+    d2, p2, q2, n2 = signed_distance(sphere, at(0.0, 0.07), box, coal.Transform3s())
+    assert d1 == pytest.approx(0.03) and d2 == pytest.approx(0.05)
+    assert np.allclose(n1, [-1, 0, 0]) and np.allclose(n2, [0, -1, 0])
+    for before, now in zip(kept, (p1, q1, n1)):
+        assert np.array_equal(before, now)
