@@ -46,6 +46,7 @@ __all__ = ["ObjectGeometry", "ConvexPiece", "SurfaceQuery", "MassProperties", "C
 
 log = logging.getLogger(__name__)
 _SIGN_NEIGHBOURS = 8
+_STACKED_CONTAINS = 512  # ObjectGeometry.contains tests up to this many points against all halfspaces at once
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -190,6 +191,9 @@ class ObjectGeometry:
         self.bounds = np.stack([np.minimum(lo, self.surface_points.min(0)), np.maximum(hi, self.surface_points.max(0))])
         self._piece_lo = np.array([p.vertices.min(0) for p in self.pieces])
         self._piece_hi = np.array([p.vertices.max(0) for p in self.pieces])
+        # every piece's halfspaces stacked, for one product per query in :meth:`contains`
+        self._faces = np.concatenate([p.equations for p in self.pieces])
+        self._face_start = np.cumsum([0] + [len(p.equations) for p in self.pieces[:-1]])
 
     # ------------------------------------------------------------------ construction
 
@@ -305,6 +309,14 @@ class ObjectGeometry:
     def contains(self, points, tol: float = 0.0) -> np.ndarray:
         """(N,) True where points lie inside some convex piece (within ``tol`` m)."""
         p = np.atleast_2d(np.asarray(points, dtype=float))
+        if len(p) <= _STACKED_CONTAINS:
+            # a point is inside a piece where its largest halfspace value is ≤ tol: all pieces'
+            # halfspaces in one product (the refinement asks about ~50 points at a time, where a
+            # product per piece spends most of its time in numpy's per-call cost)
+            if not len(p):
+                return np.zeros(0, dtype=bool)
+            worst = np.maximum.reduceat(p @ self._faces[:, :3].T + self._faces[:, 3], self._face_start, axis=1)
+            return np.any(worst <= tol, axis=1)
         inside = np.zeros(len(p), dtype=bool)
         # a piece is tested only on the points not yet found inside and within its bounding box
         # (grown by tol, and by 1 nm against rounding; with tol > 0 the grown halfspaces reach

@@ -261,3 +261,21 @@ def test_convex_decomposition_after_torch_has_run(tmp_path):
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300, env=env)
     assert done.returncode == 0, done.stderr
     assert int(done.stdout.split()[-1]) > 1
+
+
+def test_contains_answers_the_same_for_few_points_and_many(mug, rng):
+    """A few points are tested against every piece's halfspaces at once, many piece by piece
+    within the pieces' boxes: the same answer, on and off the surface, with and without a
+    tolerance."""
+    cup, g = mug
+    c = ObjectGeometry.from_cloud(g.sample(2048))
+    for geometry in (g, c):
+        surface = geometry.sample(400)
+        few = np.concatenate([surface + rng.normal(scale=0.003, size=surface.shape), rng.uniform(geometry.bounds[0], geometry.bounds[1], size=(100, 3))])
+        far = np.full((2000, 3), 1.0)  # enough points for the piece-by-piece path
+        for tol in (0.0, 0.002):
+            inside = geometry.contains(few, tol)
+            assert 0.1 < inside.mean() < 0.9
+            assert np.array_equal(inside, geometry.contains(np.concatenate([few, far]), tol)[: len(few)])
+            assert np.array_equal(inside, [any(piece.contains(p[None], tol)[0] for piece in geometry.pieces) for p in few])
+    assert geometry.contains(np.zeros((0, 3))).shape == (0,)
