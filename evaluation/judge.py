@@ -67,7 +67,10 @@ class JudgeConfig:
     ends, as held, once the object has moved less than ``settle_m`` and turned less than
     ``settle_deg`` during each of ``settle_chunks`` chunks in a row — a shortcut for a planner's
     own verification (:func:`verdicts` with it on is not the protocol's verdict; its agreement
-    with the protocol is measured in docs/judge.md).
+    with the protocol is measured in docs/judge.md). ``abort_beyond`` (0: off, the protocol): the
+    fc test also fails a grasp as soon as the approach has moved the object beyond this multiple
+    of ``max_translation_m`` or of ``max_rotation_deg`` (checked at every waypoint), without
+    squeezing on and pushing — the same kind of shortcut.
     seed test: ``seed_settle_steps``; ``seed_shake_amplitude_m`` and ``seed_shake_hz`` of a
     one-period sinusoid per axis; ``seed_max_translation_m``; ``seed_max_rotation_deg``.
     Checks and metrics: ``max_initial_penetration_m``; ``contact_distance_m``;
@@ -95,6 +98,7 @@ class JudgeConfig:
     settle_m: float = 0.0
     settle_deg: float = 0.0
     settle_chunks: int = 2
+    abort_beyond: float = 0.0
     seed_settle_steps: int = 125
     seed_shake_amplitude_m: float = 0.02
     seed_shake_hz: float = 2.0
@@ -113,6 +117,8 @@ class JudgeConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise InvalidConfig(f"{name} must be > 0; got {getattr(self, name)}")
+        if not (self.abort_beyond == 0 or self.abort_beyond >= 1):
+            raise InvalidConfig(f"abort_beyond must be 0 (off) or >= 1; got {self.abort_beyond}")
         if not (self.settle_m >= 0 and self.settle_deg >= 0):
             raise InvalidConfig(f"settle_m and settle_deg must be >= 0; got {self.settle_m}, {self.settle_deg}")
         for name in ("interp_steps", "physics_steps_per_interp", "hold_chunks", "physics_steps_per_chunk", "q1_cone_edges", "settle_chunks"):
@@ -251,6 +257,18 @@ def _delta(pose_a: np.ndarray, pose_b: np.ndarray) -> tuple[float, float]:
     return dt, float(np.degrees(2 * np.arccos(min(1.0, w))))
 
 
+_AT_REST = np.array([0, 0, 0, 1.0, 0, 0, 0])  # the object's pose at reset
+_AT_REST.flags.writeable = False
+
+
+class _Moved(Exception):
+    """The approach moved the object too far (``JudgeConfig.abort_beyond``)."""
+
+    def __init__(self, translation: float, rotation: float):
+        super().__init__(translation, rotation)
+        self.translation, self.rotation = translation, rotation
+
+
 class _Unstable(Exception):
     """The simulation diverged (MuJoCo reset it for bad accelerations, or its state is not finite)."""
 
@@ -285,7 +303,10 @@ class Judge:
 
     # ------------------------------------------------------------------ motion
 
-    def _interp(self, pose1, pose2, ctrl1, ctrl2) -> None:
+    def _interp(self, pose1, pose2, ctrl1, ctrl2, watch: bool = False) -> None:
+        """Mocap and controls along a line from (pose1, ctrl1) to (pose2, ctrl2); ``watch``:
+        raise :class:`_Moved` at the first waypoint where the object is beyond
+        ``abort_beyond`` times the fc limits."""
         s = self.scene
         cfg = self.config
         n = cfg.interp_steps
@@ -296,8 +317,14 @@ class Judge:
             s.data.mocap_pos[s.mocap_id] = (1 - a) * pose1[:3] + a * pose2[:3]
             s.data.mocap_quat[s.mocap_id] = q
             s.data.ctrl[:] = (1 - a) * ctrl1 + a * ctrl2
-            mujoco.mj_forward(s.model, s.data)
+            # no mj_forward first: mj_step computes the same forward pass from the new targets
+            # (the same states bit for bit, measured on the calibration grasps)
             mujoco.mj_step(s.model, s.data, nstep=cfg.physics_steps_per_interp)
+            if watch:
+                dt, da = _delta(_AT_REST, s.object_pose())
+                if not (dt < cfg.abort_beyond * cfg.max_translation_m and da < cfg.abort_beyond * cfg.max_rotation_deg):
+                    self._check_stable()  # a diverged simulation fails as unstable, as without the watch
+                    raise _Moved(dt, da)
 
     def _check_stable(self) -> None:
         d = self.scene.data
@@ -312,15 +339,16 @@ class Judge:
         else:
             opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_GRAVITY)
 
-    def _approach(self, grasps: GraspSet, i: int) -> None:
-        """Reset to pregrasp, then pregrasp → grasp → squeeze (two stages)."""
+    def _approach(self, grasps: GraspSet, i: int, watch: bool = False) -> None:
+        """Reset to pregrasp, then pregrasp → grasp → squeeze (two stages); ``watch``: see
+        :meth:`_interp`."""
         h = self.hand
         pre = np.concatenate([grasps.pregrasp_wrist_pos[i], grasps.pregrasp_wrist_quat[i]])
         grasp = np.concatenate([grasps.wrist_pos[i], grasps.wrist_quat[i]])
         self.scene.reset(grasps.pregrasp_wrist_pos[i], grasps.pregrasp_wrist_quat[i], grasps.pregrasp_joints[i])
         c_pre, c_grasp, c_squeeze = (h.joints_to_ctrl(x) for x in (grasps.pregrasp_joints[i], grasps.joints[i], grasps.squeeze_joints[i]))
-        self._interp(pre, grasp, c_pre, c_grasp)
-        self._interp(grasp, grasp, c_grasp, c_squeeze)
+        self._interp(pre, grasp, c_pre, c_grasp, watch)
+        self._interp(grasp, grasp, c_grasp, c_squeeze, watch)
         self._check_stable()
 
     def _initial_penetration(self, grasps: GraspSet, i: int) -> bool:
@@ -333,14 +361,17 @@ class Judge:
     def _fc_test(self, grasps: GraspSet, i: int, measure: bool = True) -> tuple[bool, float, float]:
         s, cfg = self.scene, self.config
         mass = float(s.model.body_mass[s.object_body])
-        initial = np.array([0, 0, 0, 1.0, 0, 0, 0])
+        initial = _AT_REST
         worst = (0.0, 0.0)
         self._set_gravity(False)
         # The protocol replays the approach before every push, from a reset: that motion is the
         # same every time, so it runs once and its end state (MuJoCo's whole integration state:
         # positions, velocities, warm start, controls, mocap, applied forces) is restored before
         # each push, which gives the replay's result bit for bit at a sixth of the approach cost.
-        self._approach(grasps, i)
+        try:
+            self._approach(grasps, i, watch=cfg.abort_beyond > 0)
+        except _Moved as moved:
+            return False, moved.translation, moved.rotation
         if measure:
             self._squeezed()
         spec = mujoco.mjtState.mjSTATE_INTEGRATION

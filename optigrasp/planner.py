@@ -205,6 +205,14 @@ class PlanConfig:
             validation objects the same grasps and verdicts on the true mesh (62.9 %), verification
             in 19.6 s against 28.3 s. On the 240 borderline calibration grasps, made to sit on
             the judge's threshold, 98.8 % of the protocol's verdicts against 99.6 % at 50 steps.
+        verify_abort_beyond: verification fails a grasp as soon as its approach (the closing and
+            the squeeze, before any push) has moved the object beyond this multiple of the limits
+            it is verified at (``JudgeConfig.abort_beyond``; 0: it squeezes and pushes on, as the
+            protocol does). Two of three candidates fail, nearly all by being pushed off in the
+            squeeze (docs/planner.md). Default 1.5: on the 240 borderline calibration grasps the
+            same verdicts as without in every case, at the protocol's limits and at 0.4 of them,
+            in 7 and 26 % less time (at 1: 4 verdicts of 240 differ, objects turned 15–20° in the
+            squeeze and back under 15°).
         verify_fields: JudgeConfig fields over the protocol's for verification (after the
             tolerance and the settling above), as (name, value) pairs. Default: sliding friction
             0.4 instead of the protocol's 0.6, so that only grasps that hold with a margin pass:
@@ -239,6 +247,7 @@ class PlanConfig:
     verify_settle_m: float = 0.00025
     verify_settle_deg: float = 0.25
     verify_chunk_steps: int = 25
+    verify_abort_beyond: float = 1.5
     verify_fields: tuple = (("friction", (0.4, 0.02)),)
     learned_steps: int = 2
     refine_checkpoint: str | None = None
@@ -262,6 +271,8 @@ class PlanConfig:
                 raise InvalidConfig(f"{name} must be in (0, 1]; got {getattr(self, name)}")
         if not (self.verify_settle_m >= 0 and self.verify_settle_deg >= 0):
             raise InvalidConfig("verify_settle_m and verify_settle_deg must be >= 0")
+        if not (self.verify_abort_beyond == 0 or self.verify_abort_beyond >= 1):
+            raise InvalidConfig(f"verify_abort_beyond must be 0 (off) or >= 1; got {self.verify_abort_beyond}")
         if not (isinstance(self.verify_chunk_steps, int) and 1 <= self.verify_chunk_steps <= 500):
             raise InvalidConfig(f"verify_chunk_steps must be an integer in [1, 500]; got {self.verify_chunk_steps!r}")
         for name, what, low, high in (("partial_verify_rolls_deg", "angles in degrees", -np.inf, np.inf),
@@ -297,13 +308,14 @@ class PlanConfig:
 
     def settled_judge_config(self, base=None):
         """``base`` (default: the protocol's JudgeConfig) in chunks of ``verify_chunk_steps``, the
-        push as long, and pushes ended once settled (``verify_settle_m``, ``verify_settle_deg``)."""
+        push as long, pushes ended once settled (``verify_settle_m``, ``verify_settle_deg``), and
+        the test ended once the approach moved the object too far (``verify_abort_beyond``)."""
         from optigrasp.evaluation.judge import JudgeConfig
 
         base = base or JudgeConfig()
         hold_steps = base.hold_chunks * base.physics_steps_per_chunk
         return dataclasses.replace(base, physics_steps_per_chunk=self.verify_chunk_steps, hold_chunks=max(1, round(hold_steps / self.verify_chunk_steps)),
-                                   settle_m=self.verify_settle_m, settle_deg=self.verify_settle_deg)
+                                   settle_m=self.verify_settle_m, settle_deg=self.verify_settle_deg, abort_beyond=self.verify_abort_beyond)
 
     def verification_judge_config(self, partial: bool = False, other: bool = False):
         """The JudgeConfig of verification: :meth:`settled_judge_config` at ``verify_tolerance``

@@ -349,8 +349,8 @@ def test_a_successful_grasp_is_pushed_in_all_six_directions(sphere_case, monkeyp
     forces, approaches = set(), []
     original_approach, original_check = j._approach, j._check_stable
 
-    def approach(g, i):
-        original_approach(g, i)
+    def approach(g, i, **kw):
+        original_approach(g, i, **kw)
         approaches.append(1)
 
     def check():
@@ -512,3 +512,35 @@ def test_settled_pushes_end_early_with_the_protocols_verdicts(sphere_case):
     assert any(reference) and settled_chunks < 0.6 * protocol_chunks
     with pytest.raises(InvalidConfig, match="settle"):
         JudgeConfig(settle_m=-1.0)
+
+
+def test_an_approach_that_pushes_the_object_off_ends_the_test_early(sphere_case):
+    """With ``abort_beyond`` on, a grasp whose approach has already moved the object beyond that
+    multiple of the limits fails at once, before any push; the reference grasps (DexGraspBench's
+    verdicts) keep the protocol's verdicts, and off it is the protocol's."""
+    hand, obj, grasps = sphere_case
+    reference = json.loads((CASES / "dexgraspbench_reference.json").read_text())["allegro_sphere"]["dexgraspbench_success"]
+    one = grasps.subset([0])
+    # the wrist carried 12 cm past its grasp, through the 6 cm sphere: the palm shoves it off
+    approach = (one.wrist_pos - one.pregrasp_wrist_pos) / np.linalg.norm(one.wrist_pos - one.pregrasp_wrist_pos)
+    sweep = GraspSet(
+        hand=one.hand, joint_names=one.joint_names, wrist_pos=one.wrist_pos + 0.12 * approach,
+        wrist_quat=one.wrist_quat, joints=one.joints, pregrasp_wrist_pos=one.pregrasp_wrist_pos,
+        pregrasp_wrist_quat=one.pregrasp_wrist_quat, pregrasp_joints=one.pregrasp_joints, squeeze_joints=one.squeeze_joints,
+        score=one.score, status=one.status, meta=one.meta,
+    )
+
+    def run(config, g):
+        j = Judge(hand, obj, config)
+        pushes, original = [], j._check_stable
+        j._check_stable = lambda: (pushes.append(bool(j.scene.data.xfrc_applied.any())), original())
+        rows = [j.simulate(g, i) for i in range(len(g))]
+        return rows, sum(pushes)
+
+    protocol, _ = run(JudgeConfig(), sweep)
+    early, pushed = run(JudgeConfig(abort_beyond=1.5), sweep)
+    assert not protocol[0]["success"] and not early[0]["success"] and early[0]["failure"] == "dropped"
+    assert pushed == 0 and (early[0]["object_translation_m"] >= 0.075 or early[0]["object_rotation_deg"] >= 22.5)
+    assert [r["success"] for r in run(JudgeConfig(abort_beyond=1.5), grasps)[0]] == reference
+    with pytest.raises(InvalidConfig, match="abort_beyond"):
+        JudgeConfig(abort_beyond=0.5)
