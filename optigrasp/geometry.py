@@ -338,6 +338,13 @@ class ObjectGeometry:
         gap = np.maximum(0.0, np.maximum(self._piece_lo - c, c - self._piece_hi))
         return np.sqrt(np.einsum("...i,...i->...", gap, gap))
 
+    def piece_face_bounds(self, points) -> np.ndarray:
+        """(N, P) lower bounds of the signed distance of each point (N, 3) to each convex piece:
+        its largest halfspace value (the distance to the plane of the face it lies farthest
+        outside of; inside, minus the distance to the nearest face's plane, the exact depth)."""
+        p = np.atleast_2d(np.asarray(points, dtype=float))
+        return np.maximum.reduceat(p @ self._faces[:, :3].T + self._faces[:, 3], self._face_start, axis=1)
+
     def box_box_distances(self, lo, hi) -> np.ndarray:
         """(G, P) Euclidean distance of each axis-aligned box [lo, hi] ((G, 3) each) to each
         convex piece's bounding box (0 where they overlap): a lower bound of the distance of

@@ -188,7 +188,8 @@ class Linearizer:
         reach = self.reach if geoms is None else self.reach[geoms]
         bound = self.obj.piece_box_distances(poses[:, :3, 3]) - reach[:, None]
         apart = self.obj.box_box_distances(*self.geom_boxes(poses, geoms))
-        return np.where(apart > 0, np.maximum(bound, apart), bound)
+        bound = np.where(apart > 0, np.maximum(bound, apart), bound)
+        return np.maximum(bound, self.obj.piece_face_bounds(poses[:, :3, 3]) - reach[:, None])
 
     def _geom_piece_distances(self, poses, cutoff):
         """For every geom: sorted list of (d, witness on geom, witness on piece, normal geom→piece)."""

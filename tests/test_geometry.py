@@ -198,7 +198,7 @@ def test_moved_cloud_gives_moved_geometry(rng):
 
 def test_shape_distance_is_the_nearest_piece(mug, rng):
     """The pruned search (nearest bounding boxes first) returns the brute-force minimum over the
-    pieces, and the box distances are lower bounds of the piece distances."""
+    pieces, and the box and face distances are lower bounds of the piece distances."""
     import coal
 
     from optigrasp.collision import IDENTITY, signed_distance
@@ -212,6 +212,8 @@ def test_shape_distance_is_the_nearest_piece(mug, rng):
         d, _, _, _, k = g.shape_distance(shape, T, reach)
         assert d == pytest.approx(min(brute), abs=1e-9) and brute[k] == pytest.approx(d, abs=1e-9)
         assert np.all(g.piece_box_distances(T[:3, 3]) - reach <= np.array(brute) + 1e-9)
+        faces = g.piece_face_bounds(T[:3, 3])[0] - reach  # the faces' planes bound them too
+        assert np.all(faces <= np.array(brute) + 1e-9)
         d_cut = g.shape_distance(shape, T, reach, cutoff=0.005)[0]
         assert d_cut == pytest.approx(min(brute), abs=1e-9) if min(brute) <= 0.005 else d_cut > 0.005
 
