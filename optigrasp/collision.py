@@ -125,17 +125,9 @@ def _result() -> coal.DistanceResult:
 
 def signed_distance_value(shape1, T1, shape2, T2, tolerance: float = 1e-8) -> float:
     """The distance of :func:`signed_distance` alone (the same value), without the witness
-    points. The refinement makes hundreds of thousands of these queries per plan: the helpers
-    are inlined here (their calls cost as much as a short query)."""
-    res = getattr(_RESULT, "res", None)
-    if res is None:
-        res = _RESULT.res = coal.DistanceResult()
-    res.clear()
-    req = _REQUESTS.get(tolerance) or _request(tolerance)
-    T1c = T1 if type(T1) is coal.Transform3s else coal_transform(T1)
-    T2c = T2 if type(T2) is coal.Transform3s else coal_transform(T2)
-    d = float(coal.distance(shape1, T1c, shape2, T2c, req, res))
-    return d if abs(d) < 1e3 else signed_distance(shape1, T1, shape2, T2, tolerance)[0]  # EPA failed (see _epa_failed)
+    points."""
+    d = float(coal.distance(shape1, coal_transform(T1), shape2, coal_transform(T2), _request(tolerance), _result()))
+    return signed_distance(shape1, T1, shape2, T2, tolerance)[0] if _epa_failed(d) else d
 
 
 def _request(tolerance: float) -> coal.DistanceRequest:

@@ -191,7 +191,7 @@ class ObjectGeometry:
         self.bounds = np.stack([np.minimum(lo, self.surface_points.min(0)), np.maximum(hi, self.surface_points.max(0))])
         self._piece_lo = np.array([p.vertices.min(0) for p in self.pieces])
         self._piece_hi = np.array([p.vertices.max(0) for p in self.pieces])
-        # every piece's halfspaces stacked, for one product per query in :meth:`contains`
+        # every piece's halfspaces stacked, for one product per query (:meth:`piece_face_bounds`)
         self._faces = np.concatenate([p.equations for p in self.pieces])
         self._face_start = np.cumsum([0] + [len(p.equations) for p in self.pieces[:-1]])
 
@@ -315,8 +315,7 @@ class ObjectGeometry:
             # product per piece spends most of its time in numpy's per-call cost)
             if not len(p):
                 return np.zeros(0, dtype=bool)
-            worst = np.maximum.reduceat(p @ self._faces[:, :3].T + self._faces[:, 3], self._face_start, axis=1)
-            return np.any(worst <= tol, axis=1)
+            return np.any(self.piece_face_bounds(p) <= tol, axis=1)
         inside = np.zeros(len(p), dtype=bool)
         # a piece is tested only on the points not yet found inside and within its bounding box
         # (grown by tol, and by 1 nm against rounding; with tol > 0 the grown halfspaces reach

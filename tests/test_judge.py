@@ -523,12 +523,7 @@ def test_an_approach_that_pushes_the_object_off_ends_the_test_early(sphere_case)
     one = grasps.subset([0])
     # the wrist carried 12 cm past its grasp, through the 6 cm sphere: the palm shoves it off
     approach = (one.wrist_pos - one.pregrasp_wrist_pos) / np.linalg.norm(one.wrist_pos - one.pregrasp_wrist_pos)
-    sweep = GraspSet(
-        hand=one.hand, joint_names=one.joint_names, wrist_pos=one.wrist_pos + 0.12 * approach,
-        wrist_quat=one.wrist_quat, joints=one.joints, pregrasp_wrist_pos=one.pregrasp_wrist_pos,
-        pregrasp_wrist_quat=one.pregrasp_wrist_quat, pregrasp_joints=one.pregrasp_joints, squeeze_joints=one.squeeze_joints,
-        score=one.score, status=one.status, meta=one.meta,
-    )
+    sweep = dataclasses.replace(one, wrist_pos=one.wrist_pos + 0.12 * approach)
 
     def run(config, g):
         j = Judge(hand, obj, config)
