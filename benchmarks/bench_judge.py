@@ -9,7 +9,7 @@ Its ``calibration/`` folder holds 240 harder Allegro grasps on 8 validation obje
 refined, and refined then nudged) with DexGraspBench's verdicts (its README says how they were
 made): agreement overall, by kind and per object, the confusion, and each disagreement split
 into *near the threshold* (the judge that failed the grasp saw < 20° and < 65 mm) and *gross*.
-On the calibration grasps also the planner's settled verification (``--settle MM,DEG``, the
+On the calibration grasps also the planner's settled verification (``--settle MM,DEG[,CHUNKS]``, the
 default ``PlanConfig.verify_settle_m`` / ``_deg``, in its ``verify_chunk_steps``): its verdicts against the protocol's (the
 judge's above) and the simulation seconds of both.
 """
@@ -32,7 +32,7 @@ def main() -> int:
     parser.add_argument("--cases", type=pathlib.Path, default=pathlib.Path(__file__).resolve().parents[1] / "tests" / "data" / "judge-cases")
     parser.add_argument("--no-calibration", action="store_true", help="skip the 240 calibration grasps")
     parser.add_argument("--workers", type=int, default=1, help="processes for the calibration grasps")
-    parser.add_argument("--settle", default=None, help="MM,DEG of the settled verification compared on the calibration grasps (default: PlanConfig's)")
+    parser.add_argument("--settle", default=None, help="MM,DEG[,CHUNKS] of the settled verification compared on the calibration grasps (default: PlanConfig's)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
@@ -66,8 +66,11 @@ def main() -> int:
     from optigrasp import PlanConfig
 
     if args.settle:
-        mm, deg = (float(v) for v in args.settle.split(","))
-        settle = PlanConfig(verify_settle_m=1e-3 * mm, verify_settle_deg=deg)
+        values = args.settle.split(",")
+        if len(values) not in (2, 3):
+            parser.error("--settle takes MM,DEG or MM,DEG,CHUNKS")
+        extra = {"verify_settle_chunks": int(values[2])} if len(values) == 3 else {}
+        settle = PlanConfig(verify_settle_m=1e-3 * float(values[0]), verify_settle_deg=float(values[1]), **extra)
     else:
         settle = PlanConfig()
     calibration = None if args.no_calibration else calibration_agreement(args.cases / "calibration", hand, args.workers, settle)
@@ -89,7 +92,7 @@ def main() -> int:
         print("  by kind: " + ", ".join(f"{k} {100 * v:.1f} %" for k, v in c["by_kind"].items()))
         print("  per object: " + ", ".join(f"{k} {100 * v:.0f} %" for k, v in c["per_object"].items()))
         st = c["settled"]
-        print(f"  settled verification ({1e3 * st['settle_m']:.2f} mm, {st['settle_deg']:.2f} deg per chunk of {st['chunk_steps']} steps): the protocol's verdict on {100 * st['agreement_with_protocol']:.1f} % "
+        print(f"  settled verification ({1e3 * st['settle_m']:.2f} mm, {st['settle_deg']:.2f} deg per chunk of {st['chunk_steps']} steps, {st['settle_chunks']} such chunks in a row): the protocol's verdict on {100 * st['agreement_with_protocol']:.1f} % "
               f"(held there only {st['settled_only']}, the other way {st['protocol_only']}), {st['seconds']:.1f} s against the protocol's {st['protocol_seconds']:.1f} s")
     print(f"commit {provenance()['commit']}")
     return 0
@@ -139,7 +142,7 @@ def calibration_agreement(folder: pathlib.Path, hand, workers: int, settle) -> d
         "by_kind": {k: float(agree[kinds == k].mean()) for k in ("coarse", "refined", "perturbed")},
         "per_object": per_object, "dgb_success_project_fail": dgb_only, "dgb_fail_project_success": project_only,
         "near_threshold": near, "gross": gross,
-        "settled": {"settle_m": settle.verify_settle_m, "settle_deg": settle.verify_settle_deg, "chunk_steps": settle.verify_chunk_steps, "agreement_with_protocol": float(np.mean(np.array(protocol) == np.array(settled))),
+        "settled": {"settle_m": settle.verify_settle_m, "settle_deg": settle.verify_settle_deg, "chunk_steps": settle.verify_chunk_steps, "settle_chunks": settle.verify_settle_chunks, "agreement_with_protocol": float(np.mean(np.array(protocol) == np.array(settled))),
                     "settled_only": int(np.sum(np.array(settled) & ~np.array(protocol))), "protocol_only": int(np.sum(np.array(protocol) & ~np.array(settled))),
                     "seconds": seconds["settled"], "protocol_seconds": seconds["protocol"]},
         "dexgraspbench": {k: verdicts.get(k) for k in ("dexgraspbench_commit", "mujoco", "setting")},

@@ -205,6 +205,12 @@ class PlanConfig:
             validation objects the same grasps and verdicts on the true mesh (62.9 %), verification
             in 19.6 s against 28.3 s. On the 240 borderline calibration grasps, made to sit on
             the judge's threshold, 98.8 % of the protocol's verdicts against 99.6 % at 50 steps.
+        verify_settle_chunks: how many quiet chunks in a row end a push as held
+            (``JudgeConfig.settle_chunks``). Default 2: at 1, the refined candidates of every 4th
+            validation object (208, complete clouds) got the same verdicts in 13 % less
+            verification time, but on the 240 borderline calibration grasps it gives the
+            protocol's verdict on 97.9 % against 98.8 % (four held only with the shortcut;
+            ``python benchmarks/bench_judge.py --workers 2 --settle 0.25,0.25,1``).
         verify_abort_beyond: verification fails a grasp as soon as its approach (the closing and
             the squeeze, before any push) has moved the object beyond this multiple of the limits
             it is verified at (``JudgeConfig.abort_beyond``; 0: it squeezes and pushes on, as the
@@ -247,6 +253,7 @@ class PlanConfig:
     verify_settle_m: float = 0.00025
     verify_settle_deg: float = 0.25
     verify_chunk_steps: int = 25
+    verify_settle_chunks: int = 2
     verify_abort_beyond: float = 1.5
     verify_fields: tuple = (("friction", (0.4, 0.02)),)
     learned_steps: int = 2
@@ -273,6 +280,8 @@ class PlanConfig:
             raise InvalidConfig("verify_settle_m and verify_settle_deg must be >= 0")
         if not (self.verify_abort_beyond == 0 or self.verify_abort_beyond >= 1):
             raise InvalidConfig(f"verify_abort_beyond must be 0 (off) or >= 1; got {self.verify_abort_beyond}")
+        if not (isinstance(self.verify_settle_chunks, int) and 1 <= self.verify_settle_chunks <= 20):
+            raise InvalidConfig(f"verify_settle_chunks must be an integer in [1, 20]; got {self.verify_settle_chunks!r}")
         if not (isinstance(self.verify_chunk_steps, int) and 1 <= self.verify_chunk_steps <= 500):
             raise InvalidConfig(f"verify_chunk_steps must be an integer in [1, 500]; got {self.verify_chunk_steps!r}")
         for name, what, low, high in (("partial_verify_rolls_deg", "angles in degrees", -np.inf, np.inf),
@@ -315,7 +324,8 @@ class PlanConfig:
         base = base or JudgeConfig()
         hold_steps = base.hold_chunks * base.physics_steps_per_chunk
         return dataclasses.replace(base, physics_steps_per_chunk=self.verify_chunk_steps, hold_chunks=max(1, round(hold_steps / self.verify_chunk_steps)),
-                                   settle_m=self.verify_settle_m, settle_deg=self.verify_settle_deg, abort_beyond=self.verify_abort_beyond)
+                                   settle_m=self.verify_settle_m, settle_deg=self.verify_settle_deg, settle_chunks=self.verify_settle_chunks,
+                                   abort_beyond=self.verify_abort_beyond)
 
     def verification_judge_config(self, partial: bool = False, other: bool = False):
         """The JudgeConfig of verification: :meth:`settled_judge_config` at ``verify_tolerance``

@@ -84,6 +84,11 @@ def test_verification_allows_the_share_of_the_judges_limits_asked_for(box_cloud)
     assert full.status.tolist() == loose.status.tolist()
     with pytest.raises(InvalidConfig, match="verify_settle"):
         optigrasp.PlanConfig(verify_settle_m=-1.0)
+    # the quiet chunks that end a push reach the verification judge; a push needs at least one
+    assert optigrasp.PlanConfig(verify_settle_chunks=3).verification_judge_config().settle_chunks == 3
+    for bad in (0, 1.5):
+        with pytest.raises(InvalidConfig, match="verify_settle_chunks"):
+            optigrasp.PlanConfig(verify_settle_chunks=bad)
     # verify_fields: the judge's own fields for verification; without friction nothing holds
     slippery = optigrasp.plan_grasp(box_cloud, num_grasps=2, seed=0, config=optigrasp.PlanConfig(candidates=1, verify_fields=(("friction", (0.01, 0.0)),)))
     assert "verified" not in set(slippery.status)
