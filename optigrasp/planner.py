@@ -41,7 +41,8 @@ Status of each: ``verified`` (passed the judge), ``failed_<reason>`` (the judge'
 ``dropped``, ``initial_penetration``, ``unstable``; ``failed_<reason>_elsewhere``: it held on the
 planned geometry but not on another guess at a single view's hidden side,
 ``partial_verify_depth_scales``, ``partial_verify_rolls_deg``), ``too_close`` (refined ok, but the grasp's
-posture comes within ``min_clearance_m`` of the cloud's geometry), or the refinement's status
+posture comes within ``min_clearance_m`` of the cloud's geometry, and opening its fingers by up to
+``reopen_rad`` does not clear it), or the refinement's status
 (``penetration``, ``no_contact``, ``solver_failed``: such grasps are not replayed, as they rank
 below every ok one; ``ok`` when not verified; ``learned`` after the learned steps alone,
 ``unrefined`` with no refinement).
@@ -155,6 +156,19 @@ class PlanConfig:
             on the true mesh) 99.2 % of the grasps were within 1 mm of the true mesh against 97.3 %
             without (success 88.5 against 89.2 %: two grasps); on single views 94.6 against
             94.2 % (success 68.1 against 66.9 %; docs/planner.md). 0: no check.
+        reopen_rad, reopen_clearance_m: a grasp that comes within ``min_clearance_m`` has its
+            fingers opened instead, when that clears it: each finger within
+            ``reopen_clearance_m`` of the cloud's geometry is opened (its closing joints, in steps
+            of 0.01 rad, up to ``reopen_rad``) until it clears that, the rest of the hand must
+            already clear ``min_clearance_m``, and the opened fingers must not overlap
+            (:meth:`~optigrasp.solvers.refine.Refiner.open_to_clearance`); the squeeze and the
+            pregrasp stay as refined. Defaults 0.15 rad and 1 mm: on complete clouds of the 65
+            validation objects (4 grasps each, judged on the true mesh) 90.8 / 90.8 / 90.0 % held
+            at seeds 0 / 1 / 2 against 91.2 / 90.4 / 89.2 % without (within 1 mm 98.5 / 97.7 /
+            98.8 % against 98.5 / 98.1 / 98.8 %), with 4–5 % fewer candidates per grasp (3.15 /
+            3.39 / 3.37 against 3.29 / 3.53 / 3.56) and 4 % less time (both versions object by
+            object in one process); single views 80.0 / 78.8 % against 80.0 / 78.1 % (seeds 0 /
+            1) for the same work (docs/planner.md). 0: no reopening.
         completion_checkpoint: a completion network's checkpoint (``completion="learned"``;
             default: the shipped one).
         verify_tolerance: share of the judge's limits (5 cm, 15°) that verification allows the
@@ -244,6 +258,8 @@ class PlanConfig:
     completion_margin_reach_m: float = 0.02
     completion_carve_m: float = 0.004
     min_clearance_m: float = 0.0005
+    reopen_rad: float = 0.15
+    reopen_clearance_m: float = 0.001
     completion_checkpoint: str | None = None
     verify_tolerance: float = 1.0
     partial_verify_tolerance: float = 0.4
@@ -276,6 +292,8 @@ class PlanConfig:
         for name in ("verify_tolerance", "partial_verify_tolerance", "partial_other_tolerance"):
             if not 0 < getattr(self, name) <= 1:
                 raise InvalidConfig(f"{name} must be in (0, 1]; got {getattr(self, name)}")
+        if not (0 <= self.reopen_rad <= 0.5 and 0 <= self.reopen_clearance_m <= 0.01):
+            raise InvalidConfig(f"reopen_rad must be in [0, 0.5] rad and reopen_clearance_m in [0, 0.01] m; got {self.reopen_rad}, {self.reopen_clearance_m}")
         if not (self.verify_settle_m >= 0 and self.verify_settle_deg >= 0):
             raise InvalidConfig("verify_settle_m and verify_settle_deg must be >= 0")
         if not (self.verify_abort_beyond == 0 or self.verify_abort_beyond >= 1):
@@ -447,10 +465,12 @@ class _Stages:
     most of what the second core gave.
     """
 
-    def __init__(self, hand, nlp, judge, label: str, workers: int, min_clearance_m: float = 0.0, also=()):
+    def __init__(self, hand, nlp, judge, label: str, workers: int, min_clearance_m: float = 0.0, also=(), reopen_rad: float = 0.0,
+                 reopen_clearance_m: float = 0.0):
         self.hand, self.nlp, self.judge, self.label, self.workers = hand, nlp, judge, label, int(workers)
         self.also = list(also)  # Judges on other geometries a verified grasp must also hold on
         self.min_clearance_m = float(min_clearance_m)
+        self.reopen_rad, self.reopen_clearance_m = float(reopen_rad), float(reopen_clearance_m)
         self._pool = None
 
     def run(self, grasp):
@@ -461,8 +481,15 @@ class _Stages:
             result = self.nlp(grasp)
             grasp, status, grip, its = result.grasps, str(result.status[0]), float(result.grip_residual[0]), int(result.inner_iterations[0])
             if status == "ok" and self.min_clearance_m > 0:
-                gap = self.nlp.linearizer.min_distance(grasp.wrist_pos[0], grasp.wrist_quat[0], grasp.joints[0], cutoff=self.min_clearance_m)
-                status = "too_close" if gap < self.min_clearance_m else status
+                t, q, th = grasp.wrist_pos[0], grasp.wrist_quat[0], grasp.joints[0]
+                if self.nlp.linearizer.min_distance(t, q, th, cutoff=self.min_clearance_m) < self.min_clearance_m:
+                    opened = None
+                    if self.reopen_rad > 0:
+                        opened = self.nlp.open_to_clearance(t, q, th, self.min_clearance_m, self.reopen_clearance_m, self.reopen_rad)
+                    if opened is None:
+                        status = "too_close"
+                    else:
+                        grasp = dataclasses.replace(grasp, joints=opened[None])
         else:
             status, grip, its = self.label, float("nan"), None
         t1 = time.perf_counter()
@@ -653,7 +680,8 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
                 others.append(_carved_and_widened(complete_view(points @ R.T, completion, seed=seed, model=completion_model) @ R, points, config))
             also = [Judge(hand, ObjectGeometry.from_cloud(o), config.verification_judge_config(partial=True, other=True)) for o in others]
             lap("geometry", t0)
-    stages = _Stages(hand, nlp, judge, "learned" if refine == "learned" else "unrefined", workers, config.min_clearance_m, also)
+    stages = _Stages(hand, nlp, judge, "learned" if refine == "learned" else "unrefined", workers, config.min_clearance_m, also,
+                     config.reopen_rad, config.reopen_clearance_m)
     if refine.startswith("learned"):  # the learned steps run on all candidates at once (torch, batched)
         t0 = time.perf_counter()
         candidates = refiner.refine(geometry, candidates, steps=config.learned_steps)

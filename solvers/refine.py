@@ -393,6 +393,39 @@ class Refiner:
                 out.append((idx, cfg.squeeze_search_rad, False))
         return out
 
+    def open_to_clearance(self, t, q, th, min_clearance: float, target: float, max_angle: float, step: float = 0.01):
+        """The grasp's joints with each finger that comes within ``target`` of the object opened
+        (its closing joints, by multiples of ``step`` up to ``max_angle`` rad) until it clears
+        ``target``; None when a finger cannot, when the rest of the hand (palm, wrist, fingers'
+        fixed joints) is closer than ``min_clearance``, or when the opened fingers overlap one
+        another. The squeeze still closes each finger to contact from there."""
+        hand, lin = self.hand, self.linearizer
+        closing = hand.closing
+        fingers = [(f, [j for j in f.joints if closing[j] != 0]) for f in hand.fingers]
+        fingers = [(np.array(f.geoms, dtype=int), idx) for f, idx in fingers if idx]
+        on_fingers = set(np.concatenate([g for g, _ in fingers]).tolist()) if fingers else set()
+        rest = np.array([i for i in range(len(hand.geoms)) if i not in on_fingers], dtype=int)
+        cutoff = max(target, min_clearance)
+        d = lin._min_distances(hand.geom_poses(t, q, th), cutoff, [g for g, _ in fingers] + [rest])
+        if d[-1] < min_clearance:
+            return None
+        out = np.array(th, dtype=float)
+        for k, (geoms, idx) in enumerate(fingers):
+            angle = 0.0
+            while d[k] < target:
+                angle += step
+                if angle > max_angle + 1e-12:
+                    return None
+                trial = out.copy()
+                trial[idx] = np.asarray(th)[idx] - angle * closing[idx]
+                trial = hand.clip_joints(trial)
+                d[k] = lin._min_distances(hand.geom_poses(t, q, trial), cutoff, [geoms])[0]
+                if d[k] >= target:
+                    out = trial
+        if lin.self_penetration(t, q, out) > self.config.self_epsilon_m:
+            return None
+        return out
+
     def pregrasp(self, t, q, th):
         """The pregrasp and its penetration (m, ≥ 0): the first candidate from which the way to
         the grasp is free of the object and whose fingers are no deeper in one another than the

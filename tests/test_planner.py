@@ -238,16 +238,45 @@ def test_grasps_closer_than_the_minimum_clearance_are_not_kept_as_ok(box_cloud):
         poses = hand.geom_poses(g.wrist_pos[i], g.wrist_quat[i], g.joints[i])
         return min(geometry.shape_distance(geom.shape, T, 0.2, witness=False)[0] for geom, T in zip(hand.geoms, poses))
 
-    base = optigrasp.plan_grasp(box_cloud, num_grasps=3, verify=None, seed=5, config=optigrasp.PlanConfig(min_clearance_m=0.0))
+    base = optigrasp.plan_grasp(box_cloud, num_grasps=3, verify=None, seed=5, config=optigrasp.PlanConfig(min_clearance_m=0.0, reopen_rad=0.0))
     assert "too_close" not in set(base.status)
     gaps = np.array([clearance(base, i) for i in range(len(base))])
     # a minimum between the two smallest clearances: the closest grasp, and only it, is too close
     limit = float(np.mean(np.sort(gaps)[:2]))
-    checked = optigrasp.plan_grasp(box_cloud, num_grasps=3, verify=None, seed=5, config=optigrasp.PlanConfig(min_clearance_m=limit))
+    checked = optigrasp.plan_grasp(box_cloud, num_grasps=3, verify=None, seed=5, config=optigrasp.PlanConfig(min_clearance_m=limit, reopen_rad=0.0))
     assert checked.status.tolist() == ["ok", "ok", "too_close"]  # ranked below the ok ones
     assert all((checked.status[i] == "too_close") == (clearance(checked, i) < limit) for i in range(3))
     with pytest.raises(InvalidConfig, match="min_clearance_m"):
         optigrasp.PlanConfig(min_clearance_m=-0.001)
+
+
+def test_a_too_close_grasp_has_its_fingers_opened_to_the_clearance(box_cloud):
+    """``reopen_rad``: the fingers of a grasp that comes too close are opened (their closing
+    joints only, toward open) until each clears ``reopen_clearance_m``; a grasp whose palm is
+    too close, or whose finger needs more than the angle allowed, is not."""
+    from optigrasp.geometry import ObjectGeometry
+    from optigrasp.solvers.config import RefineConfig
+    from optigrasp.solvers.refine import Refiner
+
+    hand = optigrasp.load_hand("allegro")
+    nlp = Refiner(hand, ObjectGeometry.from_cloud(box_cloud), RefineConfig.for_hand(hand, dict(optigrasp.PlanConfig().refine_fields)))
+    g = optigrasp.plan_grasp(box_cloud, num_grasps=1, verify=None, seed=5)
+    t, q, th = g.wrist_pos[0], g.wrist_quat[0], g.joints[0]
+    idx, angle, _ = next(c for c in nlp.closures_to_contact(t, q, th) if c[2] and c[1] > 0)
+    closed = np.array(th, dtype=float)
+    closed[idx] += angle * hand.closing[idx]  # this finger now touches the geometry
+    closed = hand.clip_joints(closed)
+    lin = nlp.linearizer
+    assert lin.min_distance(t, q, closed, cutoff=0.01) < 0.0005
+    opened = nlp.open_to_clearance(t, q, closed, 0.0005, 0.001, 0.15)
+    assert opened is not None and lin.min_distance(t, q, opened, cutoff=0.01) >= 0.0005
+    moved = np.flatnonzero(opened != closed)
+    assert len(moved) and (hand.closing[moved] != 0).all()  # closing joints only
+    assert ((opened - closed) * hand.closing <= 1e-12).all()  # and toward open
+    assert nlp.open_to_clearance(t, q, closed, 0.0005, 0.001, 0.005) is None  # too small an angle
+    assert nlp.open_to_clearance(t, q, closed, 0.2, 0.001, 0.15) is None  # the palm is within 20 cm
+    with pytest.raises(InvalidConfig, match="reopen_rad"):
+        optigrasp.PlanConfig(reopen_rad=-0.1)
 
 
 def test_two_workers_plan_the_grasps_of_one(box_cloud):
