@@ -394,12 +394,14 @@ class Refiner:
         return out
 
     def open_to_clearance(self, t, q, th, min_clearance: float, target: float, max_angle: float, step: float = 0.01):
-        """The grasp's joints with each finger that comes within ``target`` of the object opened
-        (its closing joints, by multiples of ``step`` up to ``max_angle`` rad) until it clears
-        ``target``; None when a finger cannot, when the rest of the hand (palm, wrist, fingers'
-        fixed joints) is closer than ``min_clearance``, or when the opened fingers overlap one
-        another. The squeeze still closes each finger to contact from there."""
+        """The grasp's joints with each finger that comes within ``target`` (at least
+        ``min_clearance``) of the object opened (its closing joints, by multiples of ``step`` up to
+        ``max_angle`` rad) until it clears that; None when a finger cannot, when the rest of the
+        hand (palm, wrist, fingers without closing joints) is closer than ``min_clearance``, or
+        when the opened fingers overlap one another. The squeeze still closes each finger to
+        contact from there."""
         hand, lin = self.hand, self.linearizer
+        target = max(target, min_clearance)
         closing = hand.closing
         fingers = [(f, [j for j in f.joints if closing[j] != 0]) for f in hand.fingers]
         fingers = [(np.array(f.geoms, dtype=int), idx) for f, idx in fingers if idx]

@@ -273,6 +273,8 @@ def test_a_too_close_grasp_has_its_fingers_opened_to_the_clearance(box_cloud):
     moved = np.flatnonzero(opened != closed)
     assert len(moved) and (hand.closing[moved] != 0).all()  # closing joints only
     assert ((opened - closed) * hand.closing <= 1e-12).all()  # and toward open
+    low = nlp.open_to_clearance(t, q, closed, 0.0005, 0.0, 0.15)  # a target below the minimum: the minimum
+    assert low is not None and lin.min_distance(t, q, low, cutoff=0.01) >= 0.0005
     assert nlp.open_to_clearance(t, q, closed, 0.0005, 0.001, 0.005) is None  # too small an angle
     assert nlp.open_to_clearance(t, q, closed, 0.2, 0.001, 0.15) is None  # the palm is within 20 cm
     with pytest.raises(InvalidConfig, match="reopen_rad"):
