@@ -332,9 +332,8 @@ class Refiner:
         """
         hand, lin, cfg = self.hand, self.linearizer, self.config
         closing = hand.closing
-        fingers = [(f, [j for j in f.joints if closing[j] != 0]) for f in hand.fingers]
-        fingers = [(f, idx) for f, idx in fingers if idx]
-        finger_geoms = [np.array(f.geoms, dtype=int) for f, _ in fingers]
+        fingers = self._closing_fingers
+        finger_geoms = [geoms for geoms, _ in fingers]
         touch = cfg.squeeze_touch_m
         K = len(fingers)
 
@@ -393,6 +392,19 @@ class Refiner:
                 out.append((idx, cfg.squeeze_search_rad, False))
         return out
 
+    @functools.cached_property
+    def _closing_fingers(self) -> list[tuple[np.ndarray, list[int]]]:
+        """Per finger with closing joints: (its geoms' indices, its closing joints' indices)."""
+        closing = self.hand.closing
+        fingers = [(f, [j for j in f.joints if closing[j] != 0]) for f in self.hand.fingers]
+        return [(np.array(f.geoms, dtype=int), idx) for f, idx in fingers if idx]
+
+    @functools.cached_property
+    def _fixed_geoms(self) -> np.ndarray:
+        """Indices of the geoms no closing joint moves (palm, wrist, fingers without closing joints)."""
+        moved = {int(g) for geoms, _ in self._closing_fingers for g in geoms}
+        return np.array([i for i in range(len(self.hand.geoms)) if i not in moved], dtype=int)
+
     def open_to_clearance(self, t, q, th, min_clearance: float, target: float, max_angle: float, step: float = 0.01):
         """The grasp's joints with each finger that comes within ``target`` (at least
         ``min_clearance``) of the object opened (its closing joints, by multiples of ``step`` up to
@@ -403,12 +415,8 @@ class Refiner:
         hand, lin = self.hand, self.linearizer
         target = max(target, min_clearance)
         closing = hand.closing
-        fingers = [(f, [j for j in f.joints if closing[j] != 0]) for f in hand.fingers]
-        fingers = [(np.array(f.geoms, dtype=int), idx) for f, idx in fingers if idx]
-        on_fingers = set(np.concatenate([g for g, _ in fingers]).tolist()) if fingers else set()
-        rest = np.array([i for i in range(len(hand.geoms)) if i not in on_fingers], dtype=int)
-        cutoff = max(target, min_clearance)
-        d = lin._min_distances(hand.geom_poses(t, q, th), cutoff, [g for g, _ in fingers] + [rest])
+        fingers = self._closing_fingers
+        d = lin._min_distances(hand.geom_poses(t, q, th), target, [g for g, _ in fingers] + [self._fixed_geoms])
         if d[-1] < min_clearance:
             return None
         out = np.array(th, dtype=float)
@@ -421,7 +429,7 @@ class Refiner:
                 trial = out.copy()
                 trial[idx] = np.asarray(th)[idx] - angle * closing[idx]
                 trial = hand.clip_joints(trial)
-                d[k] = lin._min_distances(hand.geom_poses(t, q, trial), cutoff, [geoms])[0]
+                d[k] = lin._min_distances(hand.geom_poses(t, q, trial), target, [geoms])[0]
                 if d[k] >= target:
                     out = trial
         if lin.self_penetration(t, q, out) > self.config.self_epsilon_m:
