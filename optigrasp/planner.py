@@ -156,6 +156,20 @@ class PlanConfig:
             on the true mesh) 99.2 % of the grasps were within 1 mm of the true mesh against 97.3 %
             without (success 88.5 against 89.2 %: two grasps); on single views 94.6 against
             94.2 % (success 68.1 against 66.9 %; docs/planner.md). 0: no check.
+        surface_offset_m: a cloud planned on as it is (not completed) has its points moved out
+            along their normals by this much before its geometry is built, so the NLP, the
+            clearance check and verification all see a surface this much outside the points. A
+            cloud's solid lies inside the object the judge collides: between its points, across
+            edges and corners (a box's 2048 samples cut its edges by up to 3 mm), and where the
+            judge's convex pieces (coacd's, as DexGraspBench's) bridge a concave surface (0.6 mm
+            outside a blob's mesh at the median). Default 0.3 mm: on complete clouds of the 65
+            validation objects (4 grasps each, judged on the true mesh) 94.2 / 88.5 / 88.8 % held
+            at seeds 0 / 1 / 2 against 90.8 / 90.8 / 90.0 % without (706 of 780 either way), 99.9
+            against 98.3 % within 1 mm of the true mesh (1 grasp deeper against 13), with 5 %
+            fewer candidates per grasp (3.15 against 3.30); on 32 training objects 91.4 % either
+            way, 100 against 99.2 % within 1 mm, 2.90 against 3.12 candidates; 0.6 mm: 89.6 %,
+            99.7 % (docs/planner.md). A completed view keeps its margin instead (0.3 mm more on it
+            held 72.7 against 80.0 %). 0: the points as they are.
         reopen_rad, reopen_clearance_m: a grasp that comes within ``min_clearance_m`` has its
             fingers opened instead, when that clears it: each finger within
             ``reopen_clearance_m`` of the cloud's geometry is opened (its closing joints, in steps
@@ -258,6 +272,7 @@ class PlanConfig:
     completion_margin_reach_m: float = 0.02
     completion_carve_m: float = 0.004
     min_clearance_m: float = 0.0005
+    surface_offset_m: float = 0.0003
     reopen_rad: float = 0.15
     reopen_clearance_m: float = 0.001
     completion_checkpoint: str | None = None
@@ -287,6 +302,8 @@ class PlanConfig:
             raise InvalidConfig("partial_clearance_m must be >= 0")
         if not 0 <= self.min_clearance_m <= 0.01:
             raise InvalidConfig(f"min_clearance_m must be in [0, 0.01] m; got {self.min_clearance_m}")
+        if not 0 <= self.surface_offset_m <= 0.005:
+            raise InvalidConfig(f"surface_offset_m must be in [0, 0.005] m; got {self.surface_offset_m}")
         if not 0 <= self.completion_margin_m <= 0.02:
             raise InvalidConfig(f"completion_margin_m must be in [0, 0.02] m; got {self.completion_margin_m}")
         for name in ("verify_tolerance", "partial_verify_tolerance", "partial_other_tolerance"):
@@ -624,7 +641,13 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     guessed = planned_on  # the completion as the network or the method gave it
     if completed:
         planned_on = _carved_and_widened(guessed, points, config)
-    geometry = ObjectGeometry.from_cloud(planned_on)
+    solid = planned_on  # the points the geometry is built from
+    if config.surface_offset_m > 0 and not completed:
+        from optigrasp.geometry import cloud_normals
+
+        solid_pts, solid_normals = cloud_normals(planned_on)
+        solid = solid_pts + config.surface_offset_m * solid_normals
+    geometry = ObjectGeometry.from_cloud(solid)
     lap("geometry", t0)
     say(f"geometry: {len(geometry.pieces)} convex pieces")
 

@@ -238,16 +238,43 @@ def test_grasps_closer_than_the_minimum_clearance_are_not_kept_as_ok(box_cloud):
         poses = hand.geom_poses(g.wrist_pos[i], g.wrist_quat[i], g.joints[i])
         return min(geometry.shape_distance(geom.shape, T, 0.2, witness=False)[0] for geom, T in zip(hand.geoms, poses))
 
-    base = optigrasp.plan_grasp(box_cloud, num_grasps=3, verify=None, seed=5, config=optigrasp.PlanConfig(min_clearance_m=0.0, reopen_rad=0.0))
+    base = optigrasp.plan_grasp(box_cloud, num_grasps=3, verify=None, seed=5, config=optigrasp.PlanConfig(min_clearance_m=0.0, reopen_rad=0.0, surface_offset_m=0.0))
     assert "too_close" not in set(base.status)
     gaps = np.array([clearance(base, i) for i in range(len(base))])
     # a minimum between the two smallest clearances: the closest grasp, and only it, is too close
     limit = float(np.mean(np.sort(gaps)[:2]))
-    checked = optigrasp.plan_grasp(box_cloud, num_grasps=3, verify=None, seed=5, config=optigrasp.PlanConfig(min_clearance_m=limit, reopen_rad=0.0))
+    checked = optigrasp.plan_grasp(box_cloud, num_grasps=3, verify=None, seed=5, config=optigrasp.PlanConfig(min_clearance_m=limit, reopen_rad=0.0, surface_offset_m=0.0))
     assert checked.status.tolist() == ["ok", "ok", "too_close"]  # ranked below the ok ones
     assert all((checked.status[i] == "too_close") == (clearance(checked, i) < limit) for i in range(3))
     with pytest.raises(InvalidConfig, match="min_clearance_m"):
         optigrasp.PlanConfig(min_clearance_m=-0.001)
+
+
+def test_the_surface_offset_grows_the_planned_geometry(box_cloud):
+    """``surface_offset_m``: the geometry is built from the cloud's points moved out along their
+    normals by this much, so a grasp the planner calls ok keeps ``min_clearance_m`` from the grown
+    surface, about the offset more from the cloud's own."""
+    from optigrasp.geometry import ObjectGeometry, cloud_normals
+
+    hand = optigrasp.load_hand("allegro")
+    geometry = ObjectGeometry.from_cloud(box_cloud)
+    offset = 0.002
+    pts, normals = cloud_normals(box_cloud)
+    grown = ObjectGeometry.from_cloud(pts + offset * normals)
+    depth = -grown.query(box_cloud).distance  # the cloud's points lie inside the grown surface by the offset
+    assert abs(np.median(depth) - offset) < 0.0003
+
+    def clearance(g, i):  # the posture's smallest signed distance to the cloud's own geometry, m
+        poses = hand.geom_poses(g.wrist_pos[i], g.wrist_quat[i], g.joints[i])
+        return min(geometry.shape_distance(geom.shape, T, 0.2, witness=False)[0] for geom, T in zip(hand.geoms, poses))
+
+    config = optigrasp.PlanConfig(surface_offset_m=offset, reopen_rad=0.0)
+    g = optigrasp.plan_grasp(box_cloud, num_grasps=3, verify=None, seed=5, config=config)
+    ok = np.flatnonzero(g.status == "ok")
+    assert len(ok)
+    assert all(clearance(g, i) >= config.min_clearance_m + offset - 0.0005 for i in ok)
+    with pytest.raises(InvalidConfig, match="surface_offset_m"):
+        optigrasp.PlanConfig(surface_offset_m=-0.001)
 
 
 def test_a_too_close_grasp_has_its_fingers_opened_to_the_clearance(box_cloud):
@@ -260,7 +287,8 @@ def test_a_too_close_grasp_has_its_fingers_opened_to_the_clearance(box_cloud):
 
     hand = optigrasp.load_hand("allegro")
     nlp = Refiner(hand, ObjectGeometry.from_cloud(box_cloud), RefineConfig.for_hand(hand, dict(optigrasp.PlanConfig().refine_fields)))
-    g = optigrasp.plan_grasp(box_cloud, num_grasps=1, verify=None, seed=5)
+    # planned on the cloud's own geometry, the one opened against below
+    g = optigrasp.plan_grasp(box_cloud, num_grasps=1, verify=None, seed=5, config=optigrasp.PlanConfig(surface_offset_m=0.0))
     t, q, th = g.wrist_pos[0], g.wrist_quat[0], g.joints[0]
     idx, angle, _ = next(c for c in nlp.closures_to_contact(t, q, th) if c[2] and c[1] > 0)
     closed = np.array(th, dtype=float)
