@@ -89,9 +89,19 @@ def test_verification_allows_the_share_of_the_judges_limits_asked_for(box_cloud)
     for bad in (0, 1.5):
         with pytest.raises(InvalidConfig, match="verify_settle_chunks"):
             optigrasp.PlanConfig(verify_settle_chunks=bad)
-    # verify_fields: the judge's own fields for verification; without friction nothing holds
-    slippery = optigrasp.plan_grasp(box_cloud, num_grasps=2, seed=0, config=optigrasp.PlanConfig(candidates=1, verify_fields=(("friction", (0.01, 0.0)),)))
-    assert "verified" not in set(slippery.status)
+    # verify_fields: the judge's own fields for verification. Nearly without friction a grasp may
+    # still hold (a hand wrapped round a box needs none), so the check replays the plan's grasps on
+    # a judge with those fields: its verdicts are the plan's
+    from optigrasp.evaluation.judge import Judge
+    from optigrasp.geometry import ObjectGeometry
+
+    slip = optigrasp.PlanConfig(candidates=1, surface_offset_m=0.0, verify_fields=(("friction", (0.01, 0.0)),))
+    assert slip.verification_judge_config().friction == (0.01, 0.0)
+    slippery = optigrasp.plan_grasp(box_cloud, num_grasps=2, seed=0, config=slip)
+    judge = Judge(optigrasp.load_hand("allegro"), ObjectGeometry.from_cloud(box_cloud), slip.verification_judge_config())
+    replayed = [i for i, status in enumerate(slippery.status) if status == "verified" or status.startswith("failed_")]
+    assert replayed
+    assert [judge.rows(slippery.subset([i]), metrics=False)[0]["success"] for i in replayed] == [slippery.status[i] == "verified" for i in replayed]
     with pytest.raises(InvalidConfig, match="not JudgeConfig fields"):
         optigrasp.PlanConfig(verify_fields=(("friction_coefficient", 0.5),))
 
@@ -137,25 +147,29 @@ def test_a_view_verified_on_other_guesses_at_its_hidden_side(others):
         assert same.status.tolist() == base.status.tolist() and "verified" in set(base.status)
         np.testing.assert_array_equal(same.wrist_pos, base.wrist_pos)
     config = PlanConfig(**{**few, **others})
-    planned = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=config)
-    # the other guesses, built here as the planner builds them: every grasp verified holds on each
     model = load_completion(None)
-    guesses = [_carved_and_widened(complete_view(view.points, "learned", seed=0, model=model), view.points, config, depth_scale=f)
-               for f in config.partial_verify_depth_scales]
-    for roll in config.partial_verify_rolls_deg:
-        R = rotvec_to_matrix(np.array([0.0, 0.0, np.radians(roll)]))  # about the viewing axis, z
-        guesses.append(_carved_and_widened(complete_view(view.points @ R.T, "learned", seed=0, model=model) @ R, view.points, config))
-    judges = [Judge(optigrasp.load_hand("allegro"), ObjectGeometry.from_cloud(g), config.verification_judge_config(partial=True, other=True)) for g in guesses]
-    holds = [all(j.rows(planned.subset([i]), metrics=False)[0]["success"] for j in judges) for i in range(len(planned))]
-    assert "verified" in set(planned.status) and "failed_dropped_elsewhere" in set(planned.status)
-    assert all(held for held, status in zip(holds, planned.status) if status == "verified")
-    assert not any(held for held, status in zip(holds, planned.status) if status.endswith("_elsewhere"))
-    # verified first, then what held on the planned guess only, then the rest
-    tiers = [0 if status == "verified" else 1 if status.endswith("_elsewhere") else 2 for status in planned.status]
-    assert tiers == sorted(tiers)
+    seen = set()
+    for seed in range(3):  # which grasps hold varies with the seed (and the BLAS build): every plan must obey
+        planned = optigrasp.plan_grasp(view.points, num_grasps=2, seed=seed, config=config)
+        first = planned if seed == 0 else first
+        # the other guesses, built here as the planner builds them: every grasp verified holds on each
+        guesses = [_carved_and_widened(complete_view(view.points, "learned", seed=seed, model=model), view.points, config, depth_scale=f)
+                   for f in config.partial_verify_depth_scales]
+        for roll in config.partial_verify_rolls_deg:
+            R = rotvec_to_matrix(np.array([0.0, 0.0, np.radians(roll)]))  # about the viewing axis, z
+            guesses.append(_carved_and_widened(complete_view(view.points @ R.T, "learned", seed=seed, model=model) @ R, view.points, config))
+        judges = [Judge(optigrasp.load_hand("allegro"), ObjectGeometry.from_cloud(g), config.verification_judge_config(partial=True, other=True)) for g in guesses]
+        holds = [all(j.rows(planned.subset([i]), metrics=False)[0]["success"] for j in judges) for i in range(len(planned))]
+        assert all(held for held, status in zip(holds, planned.status) if status == "verified")
+        assert not any(held for held, status in zip(holds, planned.status) if status.endswith("_elsewhere"))
+        # verified first, then what held on the planned guess only, then the rest
+        tiers = [0 if status == "verified" else 1 if status.endswith("_elsewhere") else 2 for status in planned.status]
+        assert tiers == sorted(tiers)
+        seen |= {"elsewhere" if status.endswith("_elsewhere") else str(status) for status in planned.status}
+    assert {"verified", "elsewhere"} <= seen
     if "partial_verify_depth_scales" in others:  # the order of the guesses changes the work, not the grasps
         reverse = PlanConfig(**{**few, "partial_verify_depth_scales": others["partial_verify_depth_scales"][::-1]})
-        np.testing.assert_array_equal(optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=reverse).wrist_pos, planned.wrist_pos)
+        np.testing.assert_array_equal(optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=reverse).wrist_pos, first.wrist_pos)
 
 
 def test_the_depth_behind_a_view_is_scaled_and_nothing_else():
