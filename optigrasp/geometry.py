@@ -104,12 +104,18 @@ class CloudGeometryConfig:
             (1.2 × the 90th percentile of neighbour distances), at least extent / 40 and 2.5 mm.
         max_pieces: number of convex pieces (k-means clusters of the solid voxels).
         seed: k-means seed.
+        orientation_dilations: dilations that close the voxel shell that orients the normals
+            (then filled and eroded back as many times). 1 (default): the solid's own, which
+            leaves 20-45 % of the normals of a randomly sampled primitive's 2048 points pointing
+            in (22 % over the 65 validation objects); 2: none of a primitive's (8.5 % over the
+            65, mostly on blobs). 2 planned no better (docs/objects.md), so 1 stays the default.
     """
 
     normal_neighbours: int = 16
     voxel_pitch_m: float | None = None
     max_pieces: int = 24
     seed: int = 0
+    orientation_dilations: int = 1
 
     def __post_init__(self):
         if self.normal_neighbours < 5:
@@ -118,6 +124,8 @@ class CloudGeometryConfig:
             raise InvalidConfig(f"voxel_pitch_m must be in [0.0005, 0.05] m; got {self.voxel_pitch_m}")
         if self.max_pieces < 1:
             raise InvalidConfig("max_pieces must be at least 1")
+        if not 1 <= self.orientation_dilations <= 4:
+            raise InvalidConfig(f"orientation_dilations must be in 1..4; got {self.orientation_dilations}")
 
 
 MAX_MESH_EXTENT_M = 1.0  # as for clouds: a larger object is not graspable, and usually millimetres
@@ -476,7 +484,19 @@ def _cloud_solid_and_normals(points, viewpoint, config: CloudGeometryConfig):
         view = (np.asarray(viewpoint, dtype=float) - centre) @ axes
         flip = np.einsum("ij,ij->i", normals, view - pts) < 0
     else:
-        soft = ndimage.uniform_filter(solid.astype(float), size=3)
+        # Orientation asks which side of a point is the solid's, so it needs a solid whose inside
+        # is filled. One dilation leaves the shell of a 2048-point random sample open where the
+        # points leave holes wider than their neighbour distances (the fill then adds nothing:
+        # spheres, boxes, cylinders keep a fifth of their volume), and the normals point in at
+        # 20-45 % of their points; a shell closed by ``orientation_dilations`` = 2 orients them
+        # (docs/objects.md). The planner's defaults were chosen with the solid's own (1).
+        inner = solid
+        if config.orientation_dilations > 1:
+            k = config.orientation_dilations
+            grid = np.pad(occ, k)
+            closed_k = ndimage.binary_dilation(grid, iterations=k)
+            inner = (ndimage.binary_erosion(ndimage.binary_fill_holes(closed_k), iterations=k) | grid)[k:-k, k:-k, k:-k]
+        soft = ndimage.uniform_filter(inner.astype(float), size=3)
         step = 1.5 * pitch
 
         def occupancy(q):

@@ -169,7 +169,9 @@ class PlanConfig:
             fewer candidates per grasp (3.15 against 3.30); on 32 training objects 91.4 % either
             way, 100 against 99.2 % within 1 mm, 2.90 against 3.12 candidates; 0.6 mm: 89.6 %,
             99.7 % (docs/planner.md). A completed view keeps its margin instead (0.3 mm more on it
-            held 77.1 against 79.4 %, seeds 0 and 1). 0: the points as they are.
+            held 77.1 against 79.4 %, seeds 0 and 1). 0: the points as they are. The normals are
+            ``cloud_normals``', of which a share points in (docs/objects.md): those points move
+            in, and the solid grows where the others move out.
         reopen_rad, reopen_clearance_m: a grasp that comes within ``min_clearance_m`` has its
             fingers opened instead, when that clears it: each finger within
             ``reopen_clearance_m`` of the cloud's geometry is opened (its closing joints, in steps

@@ -180,6 +180,26 @@ def test_cloud_normals_point_out_of_the_solid(rng):
     np.testing.assert_array_equal(normals, c.surface_normals)
 
 
+@pytest.mark.parametrize("shape", ["box", "sphere", "cylinder"])
+def test_normals_of_randomly_sampled_clouds_point_outward(shape):
+    """Uniform random samples (a real scan's spacing, not the even one of ``sample``) leave holes
+    in the voxel shell wider than the points' neighbour distances: the shell closed by two
+    dilations orients the normals out of the object everywhere (by the solid's own, the default,
+    20-45 % point in)."""
+    from optigrasp.errors import InvalidConfig
+    from optigrasp.geometry import CloudGeometryConfig
+
+    mesh = {"box": trimesh.creation.box((0.12, 0.07, 0.055)), "sphere": trimesh.creation.icosphere(4, radius=0.04),
+            "cylinder": trimesh.creation.cylinder(radius=0.03, height=0.12, sections=64)}[shape]
+    pts = np.asarray(trimesh.sample.sample_surface(mesh, 2048, seed=0)[0])
+    c = ObjectGeometry.from_cloud(pts, config=CloudGeometryConfig(orientation_dilations=2))
+    _, _, tri = trimesh.proximity.closest_point(mesh, c.surface_points)
+    outward = np.einsum("ij,ij->i", c.surface_normals, mesh.face_normals[tri]) > 0
+    assert outward.mean() > 0.99
+    with pytest.raises(InvalidConfig, match="orientation_dilations"):
+        CloudGeometryConfig(orientation_dilations=0)
+
+
 def test_moved_cloud_gives_moved_geometry(rng):
     """Exactly so for an object without symmetric inertia (a blob); for a body of revolution
     the principal axes in its symmetry plane are arbitrary, and the pieces differ by ~a voxel."""
