@@ -251,7 +251,9 @@ class ObjectGeometry:
         interior cavities filled, eroded back (keeping every occupied voxel). Convex pieces are
         hulls of k-means clusters of solid voxel centres plus the cloud points they hold, so a
         hand link inside the cloud's volume reads inside (conservative). Normals: PCA over
-        neighbours, oriented out of the solid (toward ``viewpoint`` for a single view when given).
+        neighbours, oriented out of the solid (toward ``viewpoint`` for a single view when given);
+        where one dilation leaves the shell open, the solid is that shell and a share of them
+        point in (``CloudGeometryConfig.orientation_dilations``).
         """
         config = config or CloudGeometryConfig()
         world_pts, axes, centre, pts, pitch, origin, solid, normals, timings = _cloud_solid_and_normals(points, viewpoint, config)
