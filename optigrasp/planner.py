@@ -502,9 +502,8 @@ class _Stages:
             if status == "ok" and self.min_clearance_m > 0:
                 t, q, th = grasp.wrist_pos[0], grasp.wrist_quat[0], grasp.joints[0]
                 if self.nlp.linearizer.min_distance(t, q, th, cutoff=self.min_clearance_m) < self.min_clearance_m:
-                    opened = None
-                    if self.reopen_rad > 0:
-                        opened = self.nlp.open_to_clearance(t, q, th, self.min_clearance_m, self.reopen_clearance_m, self.reopen_rad)
+                    opened = (self.nlp.open_to_clearance(t, q, th, self.min_clearance_m, self.reopen_clearance_m, self.reopen_rad)
+                              if self.reopen_rad > 0 else None)
                     if opened is None:
                         status = "too_close"
                     else:

@@ -26,6 +26,12 @@ def box_cloud():
     return np.asarray(points)
 
 
+def clearance(hand, geometry, g, i):
+    """The smallest signed distance (m) of grasp ``i`` of ``g``'s posture to ``geometry``."""
+    poses = hand.geom_poses(g.wrist_pos[i], g.wrist_quat[i], g.joints[i])
+    return min(geometry.shape_distance(geom.shape, T, 0.2, witness=False)[0] for geom, T in zip(hand.geoms, poses))
+
+
 def run(*args, **kw):
     return subprocess.run([sys.executable, "-m", "optigrasp.cli", *args], capture_output=True, text=True,
                           env={**os.environ, "MUJOCO_GL": "egl"}, **kw)
@@ -151,7 +157,8 @@ def test_a_view_verified_on_other_guesses_at_its_hidden_side(others):
     seen = set()
     for seed in range(8):  # which grasps hold varies with the seed (and the BLAS kernels): every plan must obey
         planned = optigrasp.plan_grasp(view.points, num_grasps=2, seed=seed, config=config)
-        first = planned if seed == 0 else first
+        if seed == 0:
+            first = planned  # for the order of the guesses, below
         # the other guesses, built here as the planner builds them: every grasp verified holds on each
         guesses = [_carved_and_widened(complete_view(view.points, "learned", seed=seed, model=model), view.points, config, depth_scale=f)
                    for f in config.partial_verify_depth_scales]
@@ -250,18 +257,14 @@ def test_grasps_closer_than_the_minimum_clearance_are_not_kept_as_ok(box_cloud):
     hand = optigrasp.load_hand("allegro")
     geometry = ObjectGeometry.from_cloud(box_cloud)
 
-    def clearance(g, i):  # the posture's smallest signed distance to the cloud's geometry, m
-        poses = hand.geom_poses(g.wrist_pos[i], g.wrist_quat[i], g.joints[i])
-        return min(geometry.shape_distance(geom.shape, T, 0.2, witness=False)[0] for geom, T in zip(hand.geoms, poses))
-
     base = optigrasp.plan_grasp(box_cloud, num_grasps=3, verify=None, seed=5, config=optigrasp.PlanConfig(min_clearance_m=0.0, reopen_rad=0.0, surface_offset_m=0.0))
     assert "too_close" not in set(base.status)
-    gaps = np.array([clearance(base, i) for i in range(len(base))])
+    gaps = np.array([clearance(hand, geometry, base, i) for i in range(len(base))])
     # a minimum between the two smallest clearances: the closest grasp, and only it, is too close
     limit = float(np.mean(np.sort(gaps)[:2]))
     checked = optigrasp.plan_grasp(box_cloud, num_grasps=3, verify=None, seed=5, config=optigrasp.PlanConfig(min_clearance_m=limit, reopen_rad=0.0, surface_offset_m=0.0))
     assert checked.status.tolist() == ["ok", "ok", "too_close"]  # ranked below the ok ones
-    assert all((checked.status[i] == "too_close") == (clearance(checked, i) < limit) for i in range(3))
+    assert all((checked.status[i] == "too_close") == (clearance(hand, geometry, checked, i) < limit) for i in range(3))
     with pytest.raises(InvalidConfig, match="min_clearance_m"):
         optigrasp.PlanConfig(min_clearance_m=-0.001)
 
@@ -280,10 +283,6 @@ def test_the_surface_offset_grows_the_planned_geometry(box_cloud):
     depth = -grown.query(box_cloud).distance  # the cloud's points lie inside the grown surface by the offset
     assert abs(np.median(depth) - offset) < 0.0003
 
-    def clearance(g, i, of=geometry):  # the posture's smallest signed distance to a geometry (the cloud's own), m
-        poses = hand.geom_poses(g.wrist_pos[i], g.wrist_quat[i], g.joints[i])
-        return min(of.shape_distance(geom.shape, T, 0.2, witness=False)[0] for geom, T in zip(hand.geoms, poses))
-
     config = optigrasp.PlanConfig(surface_offset_m=offset, reopen_rad=0.0)
     g = optigrasp.plan_grasp(box_cloud, num_grasps=3, verify=None, seed=5, config=config)
     ok = np.flatnonzero(g.status == "ok")
@@ -291,8 +290,8 @@ def test_the_surface_offset_grows_the_planned_geometry(box_cloud):
     # every ok grasp keeps the minimum clearance from the grown surface it was planned on, and from
     # the cloud's own about the offset more (the two solids' convex pieces differ by tenths of a
     # millimetre here and there: at the median)
-    assert all(clearance(g, i, grown) >= config.min_clearance_m - 1e-5 for i in ok)
-    assert np.median([clearance(g, i) - clearance(g, i, grown) for i in ok]) >= offset - 0.0005
+    assert all(clearance(hand, grown, g, i) >= config.min_clearance_m - 1e-5 for i in ok)
+    assert np.median([clearance(hand, geometry, g, i) - clearance(hand, grown, g, i) for i in ok]) >= offset - 0.0005
     with pytest.raises(InvalidConfig, match="surface_offset_m"):
         optigrasp.PlanConfig(surface_offset_m=-0.001)
 
