@@ -172,6 +172,11 @@ class PlanConfig:
             held 77.1 against 79.4 %, seeds 0 and 1). 0: the points as they are. The normals are
             ``cloud_normals``', of which a share points in (docs/objects.md): those points move
             in, and the solid grows where the others move out.
+        orientation_dilations: ``CloudGeometryConfig.orientation_dilations`` for every geometry
+            and every normal estimate of a plan (the cloud's, a completed view's and its other
+            guesses'). 1 (the default) orients a cloud's normals by a shell that one dilation
+            leaves open on randomly sampled clouds, so a share of them point in; 2 closes it
+            (docs/objects.md). The margins above were chosen with 1.
         reopen_rad, reopen_clearance_m: a grasp that comes within ``min_clearance_m`` has its
             fingers opened instead, when that clears it: each finger within
             ``reopen_clearance_m`` of the cloud's geometry is opened (its closing joints, in steps
@@ -275,6 +280,7 @@ class PlanConfig:
     completion_carve_m: float = 0.004
     min_clearance_m: float = 0.0005
     surface_offset_m: float = 0.0003
+    orientation_dilations: int = 1
     reopen_rad: float = 0.15
     reopen_clearance_m: float = 0.001
     completion_checkpoint: str | None = None
@@ -306,6 +312,8 @@ class PlanConfig:
             raise InvalidConfig(f"min_clearance_m must be in [0, 0.01] m; got {self.min_clearance_m}")
         if not 0 <= self.surface_offset_m <= 0.005:
             raise InvalidConfig(f"surface_offset_m must be in [0, 0.005] m; got {self.surface_offset_m}")
+        if not (isinstance(self.orientation_dilations, int) and 1 <= self.orientation_dilations <= 4):
+            raise InvalidConfig(f"orientation_dilations must be an integer in 1..4; got {self.orientation_dilations!r}")
         if not 0 <= self.completion_margin_m <= 0.02:
             raise InvalidConfig(f"completion_margin_m must be in [0, 0.02] m; got {self.completion_margin_m}")
         for name in ("verify_tolerance", "partial_verify_tolerance", "partial_other_tolerance"):
@@ -363,6 +371,12 @@ class PlanConfig:
         return dataclasses.replace(base, physics_steps_per_chunk=self.verify_chunk_steps, hold_chunks=max(1, round(hold_steps / self.verify_chunk_steps)),
                                    settle_m=self.verify_settle_m, settle_deg=self.verify_settle_deg, settle_chunks=self.verify_settle_chunks,
                                    abort_beyond=self.verify_abort_beyond)
+
+    def cloud_geometry_config(self):
+        """The ``CloudGeometryConfig`` of every geometry and normal estimate of a plan."""
+        from optigrasp.geometry import CloudGeometryConfig
+
+        return CloudGeometryConfig(orientation_dilations=self.orientation_dilations)
 
     def verification_judge_config(self, partial: bool = False, other: bool = False):
         """The JudgeConfig of verification: :meth:`settled_judge_config` at ``verify_tolerance``
@@ -452,7 +466,7 @@ def _carved_and_widened(completed: np.ndarray, observed: np.ndarray, config: "Pl
     if depth_scale != 1.0:
         completed = scale_hidden_depth(completed, observed, depth_scale)
     if config.completion_margin_m > 0:
-        completed = widen_uncertain(*cloud_normals(completed), observed, config.completion_margin_m, config.completion_margin_reach_m)
+        completed = widen_uncertain(*cloud_normals(completed, config=config.cloud_geometry_config()), observed, config.completion_margin_m, config.completion_margin_reach_m)
     return completed
 
 
@@ -646,9 +660,9 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     if config.surface_offset_m > 0 and not completed:
         from optigrasp.geometry import cloud_normals
 
-        solid_pts, solid_normals = cloud_normals(planned_on)
+        solid_pts, solid_normals = cloud_normals(planned_on, config=config.cloud_geometry_config())
         solid = solid_pts + config.surface_offset_m * solid_normals
-    geometry = ObjectGeometry.from_cloud(solid)
+    geometry = ObjectGeometry.from_cloud(solid, config=config.cloud_geometry_config())
     lap("geometry", t0)
     say(f"geometry: {len(geometry.pieces)} convex pieces")
 
@@ -702,7 +716,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
             for roll in config.partial_verify_rolls_deg if completion == "learned" else ():
                 R = rotvec_to_matrix(np.array([0.0, 0.0, np.radians(roll)]))  # about the viewing axis, z
                 others.append(_carved_and_widened(complete_view(points @ R.T, completion, seed=seed, model=completion_model) @ R, points, config))
-            also = [Judge(hand, ObjectGeometry.from_cloud(o), config.verification_judge_config(partial=True, other=True)) for o in others]
+            also = [Judge(hand, ObjectGeometry.from_cloud(o, config=config.cloud_geometry_config()), config.verification_judge_config(partial=True, other=True)) for o in others]
             lap("geometry", t0)
     stages = _Stages(hand, nlp, judge, "learned" if refine == "learned" else "unrefined", workers, config.min_clearance_m, also,
                      config.reopen_rad, config.reopen_clearance_m)

@@ -296,6 +296,37 @@ def test_the_surface_offset_grows_the_planned_geometry(box_cloud):
         optigrasp.PlanConfig(surface_offset_m=-0.001)
 
 
+def test_the_normals_orientation_reaches_every_geometry_of_a_plan(box_cloud, monkeypatch):
+    """``orientation_dilations`` reaches every normal estimate and every geometry a plan builds:
+    a complete cloud's (the surface offset's normals, the geometry), a completed view's (the
+    margin's normals, the geometry) and those of its other guesses at the hidden side."""
+    from optigrasp import geometry as geometry_module
+    from optigrasp.objects import object_path
+    from optigrasp.views import partial_view
+
+    seen = []
+    original = geometry_module._cloud_solid_and_normals
+
+    def spy(points, viewpoint, config):
+        seen.append(config.orientation_dilations)
+        return original(points, viewpoint, config)
+
+    monkeypatch.setattr(geometry_module, "_cloud_solid_and_normals", spy)
+    few = dict(candidates=1, extra_rounds=0, orientation_dilations=2)
+    optigrasp.plan_grasp(box_cloud, num_grasps=1, seed=0, config=optigrasp.PlanConfig(**few))
+    assert seen == [2, 2]  # the offset's normals, the geometry
+    seen.clear()
+    view = partial_view(trimesh.load(object_path("box_v00"), force="mesh"), seed=1)
+    optigrasp.plan_grasp(view.points, num_grasps=1, seed=0, config=optigrasp.PlanConfig(**few, partial_verify_depth_scales=(1.2,)))
+    assert seen == [2, 2, 2, 2]  # the planned guess's margin and geometry, the deeper guess's
+    seen.clear()
+    optigrasp.plan_grasp(box_cloud, num_grasps=1, seed=0, config=optigrasp.PlanConfig(candidates=1, extra_rounds=0))
+    assert seen == [1, 1]
+    for bad in (0, 5, 1.5):
+        with pytest.raises(InvalidConfig, match="orientation_dilations"):
+            optigrasp.PlanConfig(orientation_dilations=bad)
+
+
 def test_a_too_close_grasp_has_its_fingers_opened_to_the_clearance(box_cloud):
     """``reopen_rad``: the fingers of a grasp that comes too close are opened (their closing
     joints only, toward open) until each clears ``reopen_clearance_m``; a grasp whose palm is
