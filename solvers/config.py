@@ -125,6 +125,17 @@ class RefineConfig:
     linearizations, up to ``repair_max_outer_recovery`` while the exact check finds penetration)
     with ``lambda_wrench`` = ``repair_lambda_wrench`` and no opposition term, and replaced if
     that grip balances better without leaving the hand deeper in itself.
+
+    Retry: a grasp that does not end ``ok`` with a relative residual below ``retry_residual``
+    (0: never) is refined once more from the prior (solve, retreat, repair, as the first time)
+    with ``lambda_opposition`` = ``retry_lambda_opposition``, and the retry is kept if it ends
+    ``ok`` and its grip balances better (or the first did not end ``ok``). The two weights
+    settle on different contacts from the same start, and the one that balances is the one
+    that holds: on the CVAE's samples of the 65 validation objects (seeds 0 / 1, 520 grasps
+    each, judged on the true mesh), refined grasps under a residual of 0.05 passed the judge
+    87–92 % of the time, those of 0.2 and more 7–10 %; with the retry 80.0 / 71.7 % of the
+    refined grasps passed against 75.4 / 64.4 % without (docs/refinement.md). No retry when
+    ``retry_lambda_opposition`` equals ``lambda_opposition`` (the same solve).
     """
 
     contact_threshold_m: float = 0.02
@@ -171,6 +182,8 @@ class RefineConfig:
     # (42.9 % against 45.4 % with 2, two draws of 120 seeds): its default is 2 (HAND_DEFAULTS)
     repair_max_outer: int = 1
     repair_max_outer_recovery: int = 12
+    retry_residual: float = 0.05
+    retry_lambda_opposition: float = 30.0
     pregrasp_tries: tuple[tuple[float, float], ...] = ((0.05, 0.0), (0.05, 0.005), (0.1, 0.01), (0.2, 0.02), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
     pregrasp_path_checks: int = 3
     # a grasp the first solve leaves in the object is solved once more from the first of these
@@ -221,7 +234,7 @@ class RefineConfig:
                 raise InvalidConfig(f"{name} must be > 0; got {getattr(self, name)}")
         for name in ("lambda_ce", "lambda_d", "lambda_touch", "lambda_opposition", "lambda_wrench", "lambda_slack", "solver_margin_m",
                      "self_epsilon_m", "grasp_clearance_m", "squeeze_touch_m", "repair_residual", "repair_lambda_wrench",
-                     "squeeze_sync_ratio"):
+                     "squeeze_sync_ratio", "retry_residual", "retry_lambda_opposition"):
             if getattr(self, name) < 0:
                 raise InvalidConfig(f"{name} must be >= 0; got {getattr(self, name)}")
         if self.solver_margin_m >= min(self.epsilon_m, self.self_epsilon_m):

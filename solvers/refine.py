@@ -110,8 +110,11 @@ class Refiner:
         self.problem = problem if problem is not None else _problem(hand, self.config)
         self.linearizer = Linearizer(self.problem, obj)
         self._repair = None  # (problem, linearizer) of the repair solve
+        self._retry = None  # (problem, linearizer) of the retry (``config.retry_residual``)
         if self.config.squeeze == "balanced" and self.config.repair_residual > 0:
             self._repair_problem()  # built now, so that no grasp's time includes it
+        if self._retries():
+            self._retry_problem()
 
     def _x(self, state: GraspState, problem: RefineProblem | None = None) -> np.ndarray:
         pr = problem or self.problem
@@ -126,15 +129,50 @@ class Refiner:
         residual at or above it is solved once more from where it ended, with the wrench term
         on (``repair_lambda_wrench``, opposition off); the repaired grasp replaces it if it is
         fine by the exact check, leaves the hand no deeper in itself and its grip balances better.
+        With ``config.retry_residual`` > 0, a grasp that does not end ``ok`` below it is refined
+        again from the prior with ``retry_lambda_opposition`` (:meth:`_attempt` once more) and
+        the retry kept if it ends ``ok`` and balances better (``RefineConfig``).
         """
         t_start = time.perf_counter()
         hand, cfg, lin = self.hand, self.config, self.linearizer
         theta0 = hand.clip_joints(joints)
         prior = state_from_grasp(wrist_pos, wrist_quat, theta0)
         before = lin.exact_check(prior.wrist_pos, prior.wrist_quat, theta0)
-        best = self._finish(self._solve(self.problem, lin, prior, prior, before), before)
+        best = self._attempt(self.problem, lin, prior, before)
+        if self._retries() and not (best["status"] == "ok" and best["grip_residual"] < cfg.retry_residual):
+            problem, lin2 = self._retry_problem()
+            again = self._attempt(problem, lin2, prior, before)
+            old, new = best["grip_residual"], again["grip_residual"]
+            keep = again if again["status"] == "ok" and (best["status"] != "ok" or new < old or (np.isnan(old) and np.isfinite(new))) else best
+            for key in _EFFORT:  # both attempts' effort counts
+                keep[key] = best[key] + again[key]
+            best = keep
+        best = self._synchronize(best)
+        best["pregrasp"], best["pregrasp_penetration"] = self.pregrasp(best["wrist_pos"], best["wrist_quat"], best["joints"])
+        best["seconds"] = time.perf_counter() - t_start
+        return best
+
+    def _retries(self) -> bool:
+        """Whether a grasp whose grip does not balance is refined once more (``retry_residual``)."""
+        cfg = self.config
+        return cfg.squeeze == "balanced" and cfg.retry_residual > 0 and cfg.retry_lambda_opposition != cfg.lambda_opposition
+
+    def _retry_problem(self):
+        """(problem, linearizer) of the retry: the main problem with ``retry_lambda_opposition``."""
+        if self._retry is None:
+            cfg = dataclasses.replace(self.config, lambda_opposition=self.config.retry_lambda_opposition)
+            problem = _problem(self.hand, cfg)
+            self._retry = (problem, Linearizer(problem, self.obj, share=self.linearizer))
+        return self._retry
+
+    def _attempt(self, problem, lin, prior: GraspState, before) -> dict:
+        """One refinement of ``prior`` on ``problem``: the solve, the retreat when it ends in the
+        object, the repair when its grip does not balance (synchronization and pregrasp follow
+        for the attempt kept)."""
+        cfg = self.config
+        best = self._finish(self._solve(problem, lin, prior, prior, before), before)
         if best["status"] == "penetration" and cfg.retreat_tries:
-            best = self._retreat(prior, before, best)
+            best = self._retreat(prior, before, best, problem, lin)
         if cfg.squeeze == "balanced" and cfg.repair_residual > 0 and best["status"] == "ok" and not best["grip_residual"] < cfg.repair_residual:
             problem, lin2 = self._repair_problem()
             rep = self._finish(self._solve(problem, lin2, prior, best["state"], best["after"], cfg.repair_max_outer, cfg.repair_max_outer_recovery), before)
@@ -149,17 +187,15 @@ class Refiner:
             else:
                 for key in _EFFORT:
                     best[key] = rep[key]
-        best = self._synchronize(best)
-        best["pregrasp"], best["pregrasp_penetration"] = self.pregrasp(best["wrist_pos"], best["wrist_quat"], best["joints"])
-        best["seconds"] = time.perf_counter() - t_start
         return best
 
-    def _retreat(self, prior: GraspState, before, best: dict) -> dict:
+    def _retreat(self, prior: GraspState, before, best: dict, problem=None, lin=None) -> dict:
         """``best`` (left in the object) solved once more from the first of
         ``config.retreat_tries`` that is free of the object:
         its closing joints opened toward the open posture and its wrist backed off along −palm
         normal. The new solve replaces ``best`` if it ends free; both solves' effort counts."""
-        hand, lin, cfg = self.hand, self.linearizer, self.config
+        hand, cfg = self.hand, self.config
+        problem, lin = (self.problem, self.linearizer) if problem is None else (problem, lin)
         t, q, th = prior.wrist_pos, prior.wrist_quat, prior.theta
         n = hand.palm_normal_world(t, q, th)
         for opening, backoff in cfg.retreat_tries:
@@ -171,7 +207,7 @@ class Refiner:
             return best
         start = GraspState(prior.t0, prior.R0, -backoff * n, np.zeros(3), joints)
         start_check = lin.exact_check(start.wrist_pos, start.wrist_quat, start.theta)
-        out = self._finish(self._solve(self.problem, lin, prior, start, start_check), before)
+        out = self._finish(self._solve(problem, lin, prior, start, start_check), before)
         keep = out if self._free(out["after"]) else best
         for key in _EFFORT:
             keep[key] = out[key] + best[key]
@@ -524,7 +560,7 @@ def _cached_problem(hand_name: str, xml_path: str, config: RefineConfig) -> Refi
 # only in these share one problem (tests/test_solvers.py checks the list against the sources):
 # building one takes about a second even when its compiled functions are on disk.
 RUNTIME_FIELDS = ("max_outer", "max_outer_recovery", "pregrasp_path_checks", "pregrasp_tries", "repair_lambda_wrench", "repair_max_outer",
-                  "repair_max_outer_recovery", "repair_residual", "retreat_tries", "squeeze", "squeeze_cone_edges", "squeeze_contact_gap_m",
+                  "repair_max_outer_recovery", "repair_residual", "retreat_tries", "retry_lambda_opposition", "retry_residual", "squeeze", "squeeze_cone_edges", "squeeze_contact_gap_m",
                   "squeeze_force_n", "squeeze_friction", "squeeze_kp", "squeeze_regularization", "squeeze_search_rad", "squeeze_search_steps",
                   "squeeze_sync_ratio", "squeeze_touch_m", "step_tolerance")
 

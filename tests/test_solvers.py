@@ -197,7 +197,7 @@ def test_ipopt_warm_start_hands_on_the_multipliers(allegro_problem, box, warm):
     """``ipopt_warm_start=True`` (the default): every solve after the first starts from the
     previous one's multipliers; off, none is handed on. Either way the grasp ends free."""
     hand = allegro_problem.hand
-    cfg = dataclasses.replace(allegro_problem.config, ipopt_warm_start=warm, repair_residual=0.0)
+    cfg = dataclasses.replace(allegro_problem.config, ipopt_warm_start=warm, repair_residual=0.0, retry_residual=0.0)
     problem = allegro_problem if warm == allegro_problem.config.ipopt_warm_start else RefineProblem(hand, cfg)
     ref = Refiner(hand, box, cfg, problem=problem)
     solves = spy_on_solves(ref)
@@ -214,7 +214,7 @@ def test_a_first_solve_can_stop_early_and_the_loop_goes_on(allegro_problem, box,
     after that many IPOPT iterations and never ends the loop; the grasp still ends free. With one
     linearization (``max_outer`` 1) no solve is cut short."""
     hand = allegro_problem.hand
-    cfg = dataclasses.replace(allegro_problem.config, ipopt_first_max_iter=3, max_outer=max_outer, repair_residual=0.0)
+    cfg = dataclasses.replace(allegro_problem.config, ipopt_first_max_iter=3, max_outer=max_outer, repair_residual=0.0, retry_residual=0.0)
     problem = RefineProblem(hand, cfg)
     ref = Refiner(hand, box, cfg, problem=problem)
     solves = spy_on_solves(ref)
@@ -378,8 +378,8 @@ def test_a_free_start_never_ends_penetrating(allegro_problem, box):
     check — the free prior — never the penetrating one."""
     hand = allegro_problem.hand
     t, q, th = palm_facing(hand, 0.03, 0.005)
-    # no repair solve: it would use its own (not sinking) problem
-    ref = Refiner(hand, box, dataclasses.replace(allegro_problem.config, repair_residual=0.0), problem=allegro_problem)
+    # no repair solve and no retry: they would use their own (not sinking) problems
+    ref = Refiner(hand, box, dataclasses.replace(allegro_problem.config, repair_residual=0.0, retry_residual=0.0), problem=allegro_problem)
     assert ref.linearizer.exact_check(t, q, th).penetration == 0.0
 
     class Sinking:  # the problem, but every solve ends with the wrist inside the box
@@ -409,7 +409,7 @@ def test_a_grasp_left_in_the_object_is_solved_again_from_a_retreat(allegro_probl
     hand, cfg = allegro_problem.hand, allegro_problem.config
     t, q, th = palm_facing(hand, 0.03, -0.01)
     tries = cfg.retreat_tries if retreat else ()
-    ref = Refiner(hand, box, dataclasses.replace(cfg, repair_residual=0.0, retreat_tries=tries), problem=allegro_problem)
+    ref = Refiner(hand, box, dataclasses.replace(cfg, repair_residual=0.0, retry_residual=0.0, retreat_tries=tries), problem=allegro_problem)
     calls = []
 
     class Stuck:  # the problem, but the first solve's every iterate stays where it started
@@ -477,7 +477,7 @@ box = ObjectGeometry.from_mesh(trimesh.creation.box([0.06, 0.06, 0.06]), name="b
 q = matrix_to_quat(rotvec_to_matrix(np.array([0.0, -np.pi / 2, 0.0])))
 th = hand.clip_joints(hand.open_posture + 0.4 * hand.closing)
 g = GraspSet.from_grasps(hand, np.array([0.13, 0.0, 0.0]), q, th)
-res = refine(hand, box, g, RefineConfig(jit=False, max_outer=1, max_outer_recovery=1, repair_residual=0.0))
+res = refine(hand, box, g, RefineConfig(jit=False, max_outer=1, max_outer_recovery=1, repair_residual=0.0, retry_residual=0.0))
 verdict = judge(hand, box, res.grasps)
 print(res.status[0], len(verdict.success), "torch" in sys.modules)
 """

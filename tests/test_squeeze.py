@@ -134,7 +134,7 @@ def test_repair_solve_never_leaves_a_worse_grip():
     name = ds.objects[0]
     grasps = ds.load_shard(name, ds.shard_indices(name)[0]).grasps
     obj = load_object(name)
-    cfg = RefineConfig()
+    cfg = RefineConfig(retry_residual=0.0)  # the repair alone
     plain = Refiner(hand, obj, dataclasses.replace(cfg, repair_residual=0.0))
     repaired = Refiner(hand, obj, cfg)
     tried = 0
@@ -150,6 +150,56 @@ def test_repair_solve_never_leaves_a_worse_grip():
         if tried == 2:
             break
     assert tried > 0, "no grasp of the set needed a repair"
+
+
+def test_a_grasp_whose_grip_does_not_balance_is_refined_again():
+    """``retry_residual``: a grasp that does not end ok with its grip balanced below it is refined
+    once more from the prior with ``retry_lambda_opposition``; the retry is kept when it ends ok and
+    balances better (or the first attempt did not end ok), and both attempts' effort counts. A
+    grasp that balances is left as it is; with ``retry_residual`` 0, or the retry's weight equal
+    to the main one, nothing is retried."""
+    import dataclasses
+    import pathlib
+
+    from optigrasp.dataset import GraspDataset
+    from optigrasp.errors import InvalidConfig
+    from optigrasp.objects import load_object
+    from optigrasp.solvers.refine import Refiner
+
+    ds = GraspDataset(pathlib.Path(__file__).resolve().parents[1] / "assets" / "benchmarks" / "allegro_validation_grasps")
+    hand = load_hand(ds.hand)
+    name = ds.objects[0]
+    grasps = ds.load_shard(name, ds.shard_indices(name)[0]).grasps
+    obj = load_object(name)
+    cfg = RefineConfig()
+    assert cfg.retry_residual > 0 and cfg.retry_lambda_opposition != cfg.lambda_opposition
+    first = Refiner(hand, obj, dataclasses.replace(cfg, retry_residual=0.0))  # the first attempt alone
+    second = Refiner(hand, obj, dataclasses.replace(cfg, retry_residual=0.0, lambda_opposition=cfg.retry_lambda_opposition))  # the retry alone
+    both = Refiner(hand, obj, cfg)
+    assert not Refiner(hand, obj, dataclasses.replace(cfg, lambda_opposition=cfg.retry_lambda_opposition))._retries()
+    seen = set()
+    for i in range(len(grasps)):
+        start = (grasps.wrist_pos[i] + [0.0, 0.0, 0.01], grasps.wrist_quat[i], grasps.joints[i])
+        a, b = first.refine_one(*start), both.refine_one(*start)
+        if a["status"] == "ok" and a["grip_residual"] < cfg.retry_residual:
+            np.testing.assert_array_equal(b["joints"], a["joints"])
+            assert b["outer_iterations"] == a["outer_iterations"]
+            seen.add("balanced")
+            continue
+        c = second.refine_one(*start)
+        kept = c["status"] == "ok" and (a["status"] != "ok" or c["grip_residual"] < a["grip_residual"])
+        expected = c if kept else a
+        np.testing.assert_array_equal(b["wrist_pos"], expected["wrist_pos"])
+        np.testing.assert_array_equal(b["joints"], expected["joints"])
+        assert b["grip_residual"] == expected["grip_residual"]
+        assert b["outer_iterations"] == a["outer_iterations"] + c["outer_iterations"]
+        seen.add("kept" if kept else "not kept")
+        if {"balanced", "kept"} <= seen:
+            break
+    assert {"balanced", "kept"} <= seen, seen
+    for bad in (dict(retry_residual=-0.1), dict(retry_lambda_opposition=-1.0)):
+        with pytest.raises(InvalidConfig, match="retry"):
+            RefineConfig(**bad)
 
 
 def test_refined_grasps_are_ranked_by_how_well_their_grip_balances():
@@ -185,7 +235,7 @@ def test_refined_grasp_stops_short_of_contact_in_proportion_to_the_squeeze():
     name = ds.objects[0]
     grasps = ds.load_shard(name, ds.shard_indices(name)[0]).grasps
     obj = load_object(name)
-    cfg = RefineConfig(repair_residual=0.0)
+    cfg = RefineConfig(repair_residual=0.0, retry_residual=0.0)
     synced = Refiner(hand, obj, cfg)
     plain = Refiner(hand, obj, dataclasses.replace(cfg, squeeze_sync_ratio=0.0))
     beta = cfg.squeeze_sync_ratio
