@@ -113,7 +113,16 @@ class PlanConfig:
             either way pooled over 908 grasps, 98.6 against 98.9 % within 1 mm of the true mesh),
             in 16–23 % less time per grasp; LEAP 91.7 against 94.4 % (one grasp of 36) in 4 %
             less, Shadow the same grasps. Single views keep the repair (without it 74.1 against
-            76.5 % pooled over 648 grasps: docs/planner.md).
+            76.5 % pooled over 648 grasps: docs/planner.md). Complete clouds keep the
+            refinement's retry (``retry_residual``, a second solve with a stronger opposition
+            term for a grasp whose grip does not balance): 91.5 / 91.9 / 91.9 % at seeds 0 / 1
+            / 2 against 94.2 / 88.5 / 88.8 % without it (716 against 706 of 780 grasps), for 16 %
+            fewer candidates per grasp.
+        partial_refine_fields: RefineConfig fields over ``refine_fields`` for a completed single
+            view whose grasps are verified. Default: no retry (``retry_residual`` 0): with it
+            single views of the 65 validation objects held 80.0 / 78.5 % at seeds 0 / 1 against
+            80.0 / 78.8 % without, and on the 17 objects of the benchmark's table 83.8 against
+            86.8 % for 46 % more IPOPT iterations per returned grasp (docs/planner.md).
         partial_clearance_m: ``grasp_clearance_m`` for a completed single view. Default 1.5 mm
             (the completion's error, ~3 mm Chamfer, already keeps many hidden-side contacts off the
             true surface, and a wide clearance adds to it; complete clouds take the same 1.5 mm). With
@@ -274,6 +283,7 @@ class PlanConfig:
     duplicate_deg: float = 15.0
     refine_fields: tuple = (("grasp_clearance_m", 0.0015), ("squeeze_force_n", 8.0))
     complete_refine_fields: tuple = (("repair_residual", 0.0),)
+    partial_refine_fields: tuple = (("retry_residual", 0.0),)
     partial_clearance_m: float = 0.0015
     completion_margin_m: float = 0.0015
     completion_margin_reach_m: float = 0.02
@@ -347,10 +357,11 @@ class PlanConfig:
                 object.__setattr__(self, name, str(getattr(self, name)))
         from optigrasp.solvers.config import RefineConfig
 
-        for name in ("refine_fields", "complete_refine_fields"):
+        for name in ("refine_fields", "complete_refine_fields", "partial_refine_fields"):
             object.__setattr__(self, name, tuple((str(k), v) for k, v in dict(getattr(self, name)).items()))
         RefineConfig.from_dict(dict(self.refine_fields))  # a bad field fails here, before any work
         RefineConfig.from_dict({**dict(self.refine_fields), **dict(self.complete_refine_fields)})
+        RefineConfig.from_dict({**dict(self.refine_fields), **dict(self.partial_refine_fields)})
         object.__setattr__(self, "verify_fields", tuple((str(k), tuple(v) if isinstance(v, list) else v) for k, v in dict(self.verify_fields).items()))
         if self.verify_fields:
             from optigrasp.evaluation.judge import JudgeConfig
@@ -701,6 +712,8 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         fields = dict(config.refine_fields)
         if completed:
             fields["grasp_clearance_m"] = config.partial_clearance_m
+            if verify == "mujoco":
+                fields.update(config.partial_refine_fields)
         elif verify == "mujoco":
             fields.update(config.complete_refine_fields)
         nlp = Refiner(hand, geometry, RefineConfig.for_hand(hand, fields))
