@@ -28,9 +28,11 @@ __all__ = ["RefineConfig", "HAND_DEFAULTS"]
 # also run to convergence (ipopt_first_max_iter 0): stopped after 8 iterations, judged success
 # fell to 42.1 % from 46.7 % (34 grasps gained, 45 lost) for a 13 % lower median time (the
 # same 240 seeds in one run, on a CPU where the other figures above read 46.7 %, not 48.8 %).
+# Shadow takes no retry (retry_oppositions ()): its main weight is already the retry's first,
+# and a retry at 100 was not measured on it.
 HAND_DEFAULTS: dict[str, dict] = {
     "leap": {"repair_max_outer": 2, "ipopt_acceptable_iter": 0, "ipopt_obj_scaling": 1.0, "ipopt_first_max_iter": 0},
-    "shadow": {"lambda_opposition": 30.0},
+    "shadow": {"lambda_opposition": 30.0, "retry_oppositions": ()},
 }
 
 
@@ -128,14 +130,16 @@ class RefineConfig:
 
     Retry: a grasp that does not end ``ok`` with a relative residual below ``retry_residual``
     (0: never) is refined once more from the prior (solve, retreat, repair, as the first time)
-    with ``lambda_opposition`` = ``retry_lambda_opposition``, and the retry is kept if it ends
-    ``ok`` and its grip balances better (or the first did not end ``ok``). The two weights
+    with ``lambda_opposition`` = the first of ``retry_oppositions``, and the retry is kept if it
+    ends ``ok`` and its grip balances better (or the grasp kept so far did not end ``ok``); while
+    the grasp kept still does not balance below ``retry_residual``, the next weight is tried the
+    same way. The two weights
     settle on different contacts from the same start, and the one that balances is the one
     that holds: on the CVAE's samples of the 65 validation objects (seeds 0 / 1, 520 grasps
     each, judged on the true mesh), refined grasps under a residual of 0.05 passed the judge
     87–92 % of the time, those of 0.2 and more 7–10 %; with the retry 80.0 / 71.7 % of the
-    refined grasps passed against 75.4 / 64.4 % without (docs/refinement.md). No retry when
-    ``retry_lambda_opposition`` equals ``lambda_opposition`` (the same solve).
+    refined grasps passed against 75.4 / 64.4 % without (docs/refinement.md). A weight equal to
+    ``lambda_opposition`` is skipped (the same solve); () turns the retry off as 0 does.
     """
 
     contact_threshold_m: float = 0.02
@@ -183,7 +187,7 @@ class RefineConfig:
     repair_max_outer: int = 1
     repair_max_outer_recovery: int = 12
     retry_residual: float = 0.05
-    retry_lambda_opposition: float = 30.0
+    retry_oppositions: tuple[float, ...] = (30.0, 100.0)
     pregrasp_tries: tuple[tuple[float, float], ...] = ((0.05, 0.0), (0.05, 0.005), (0.1, 0.01), (0.2, 0.02), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
     pregrasp_path_checks: int = 3
     # a grasp the first solve leaves in the object is solved once more from the first of these
@@ -224,6 +228,9 @@ class RefineConfig:
         if not self.pregrasp_tries or any(len(kv) != 2 or min(kv) < 0 for kv in self.pregrasp_tries):
             raise InvalidConfig("pregrasp_tries must be (opening rad, back-off m) pairs, both >= 0")
         object.__setattr__(self, "retreat_tries", tuple(tuple(float(v) for v in kv) for kv in self.retreat_tries))
+        object.__setattr__(self, "retry_oppositions", tuple(float(v) for v in self.retry_oppositions))
+        if any(not v >= 0 for v in self.retry_oppositions):
+            raise InvalidConfig(f"retry_oppositions must be opposition weights >= 0; got {self.retry_oppositions}")
         if any(len(kv) != 2 or min(kv) < 0 for kv in self.retreat_tries):
             raise InvalidConfig("retreat_tries must be (opening rad, back-off m) pairs, both >= 0 (or empty: no retreat)")
         for name in ("contact_threshold_m", "proximity_scale_m", "proximity_scale_rad", "touch_scale_m", "epsilon_m",
@@ -234,7 +241,7 @@ class RefineConfig:
                 raise InvalidConfig(f"{name} must be > 0; got {getattr(self, name)}")
         for name in ("lambda_ce", "lambda_d", "lambda_touch", "lambda_opposition", "lambda_wrench", "lambda_slack", "solver_margin_m",
                      "self_epsilon_m", "grasp_clearance_m", "squeeze_touch_m", "repair_residual", "repair_lambda_wrench",
-                     "squeeze_sync_ratio", "retry_residual", "retry_lambda_opposition"):
+                     "squeeze_sync_ratio", "retry_residual"):
             if getattr(self, name) < 0:
                 raise InvalidConfig(f"{name} must be >= 0; got {getattr(self, name)}")
         if self.solver_margin_m >= min(self.epsilon_m, self.self_epsilon_m):

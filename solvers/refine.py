@@ -110,11 +110,11 @@ class Refiner:
         self.problem = problem if problem is not None else _problem(hand, self.config)
         self.linearizer = Linearizer(self.problem, obj)
         self._repair = None  # (problem, linearizer) of the repair solve
-        self._retry = None  # (problem, linearizer) of the retry (``config.retry_residual``)
+        self._retry = {}  # opposition weight: (problem, linearizer) of a retry (``config.retry_residual``)
         if self.config.squeeze == "balanced" and self.config.repair_residual > 0:
             self._repair_problem()  # built now, so that no grasp's time includes it
-        if self._retries():
-            self._retry_problem()
+        for weight in self._retry_weights():
+            self._retry_problem(weight)
 
     def _x(self, state: GraspState, problem: RefineProblem | None = None) -> np.ndarray:
         pr = problem or self.problem
@@ -130,8 +130,9 @@ class Refiner:
         on (``repair_lambda_wrench``, opposition off); the repaired grasp replaces it if it is
         fine by the exact check, leaves the hand no deeper in itself and its grip balances better.
         With ``config.retry_residual`` > 0, a grasp that does not end ``ok`` below it is refined
-        again from the prior with ``retry_lambda_opposition`` (:meth:`_attempt` once more) and
-        the retry kept if it ends ``ok`` and balances better (``RefineConfig``).
+        again from the prior with each of ``retry_oppositions`` in turn (:meth:`_attempt` once
+        more), while the grasp kept still does not; a retry is kept if it ends ``ok`` and
+        balances better (``RefineConfig``).
         """
         t_start = time.perf_counter()
         hand, cfg, lin = self.hand, self.config, self.linearizer
@@ -139,12 +140,13 @@ class Refiner:
         prior = state_from_grasp(wrist_pos, wrist_quat, theta0)
         before = lin.exact_check(prior.wrist_pos, prior.wrist_quat, theta0)
         best = self._attempt(self.problem, lin, prior, before)
-        if self._retries() and not (best["status"] == "ok" and best["grip_residual"] < cfg.retry_residual):
-            problem, lin2 = self._retry_problem()
-            again = self._attempt(problem, lin2, prior, before)
+        for weight in self._retry_weights():
+            if best["status"] == "ok" and best["grip_residual"] < cfg.retry_residual:
+                break
+            again = self._attempt(*self._retry_problem(weight), prior, before)
             old, new = best["grip_residual"], again["grip_residual"]
             keep = again if again["status"] == "ok" and (best["status"] != "ok" or new < old or (np.isnan(old) and np.isfinite(new))) else best
-            for key in _EFFORT:  # both attempts' effort counts
+            for key in _EFFORT:  # every attempt's effort counts
                 keep[key] = best[key] + again[key]
             best = keep
         best = self._synchronize(best)
@@ -152,18 +154,20 @@ class Refiner:
         best["seconds"] = time.perf_counter() - t_start
         return best
 
-    def _retries(self) -> bool:
-        """Whether a grasp whose grip does not balance is refined once more (``retry_residual``)."""
+    def _retry_weights(self) -> tuple[float, ...]:
+        """The opposition weights a grasp whose grip does not balance is refined again with
+        (``retry_residual``, ``retry_oppositions``; the main weight skipped)."""
         cfg = self.config
-        return cfg.squeeze == "balanced" and cfg.retry_residual > 0 and cfg.retry_lambda_opposition != cfg.lambda_opposition
+        if cfg.squeeze != "balanced" or not cfg.retry_residual > 0:
+            return ()
+        return tuple(w for w in dict.fromkeys(cfg.retry_oppositions) if w != cfg.lambda_opposition)
 
-    def _retry_problem(self):
-        """(problem, linearizer) of the retry: the main problem with ``retry_lambda_opposition``."""
-        if self._retry is None:
-            cfg = dataclasses.replace(self.config, lambda_opposition=self.config.retry_lambda_opposition)
-            problem = _problem(self.hand, cfg)
-            self._retry = (problem, Linearizer(problem, self.obj, share=self.linearizer))
-        return self._retry
+    def _retry_problem(self, weight: float):
+        """(problem, linearizer) of a retry: the main problem with ``lambda_opposition`` = ``weight``."""
+        if weight not in self._retry:
+            problem = _problem(self.hand, dataclasses.replace(self.config, lambda_opposition=weight))
+            self._retry[weight] = (problem, Linearizer(problem, self.obj, share=self.linearizer))
+        return self._retry[weight]
 
     def _attempt(self, problem, lin, prior: GraspState, before) -> dict:
         """One refinement of ``prior`` on ``problem``: the solve, the retreat when it ends in the
@@ -560,7 +564,7 @@ def _cached_problem(hand_name: str, xml_path: str, config: RefineConfig) -> Refi
 # only in these share one problem (tests/test_solvers.py checks the list against the sources):
 # building one takes about a second even when its compiled functions are on disk.
 RUNTIME_FIELDS = ("max_outer", "max_outer_recovery", "pregrasp_path_checks", "pregrasp_tries", "repair_lambda_wrench", "repair_max_outer",
-                  "repair_max_outer_recovery", "repair_residual", "retreat_tries", "retry_lambda_opposition", "retry_residual", "squeeze", "squeeze_cone_edges", "squeeze_contact_gap_m",
+                  "repair_max_outer_recovery", "repair_residual", "retreat_tries", "retry_oppositions", "retry_residual", "squeeze", "squeeze_cone_edges", "squeeze_contact_gap_m",
                   "squeeze_force_n", "squeeze_friction", "squeeze_kp", "squeeze_regularization", "squeeze_search_rad", "squeeze_search_steps",
                   "squeeze_sync_ratio", "squeeze_touch_m", "step_tolerance")
 

@@ -167,11 +167,14 @@ def test_linearized_penetration_is_exact_at_the_point_and_first_order_nearby(all
 def test_hand_5mm_inside_a_box_ends_within_epsilon(allegro_problem, box):
     hand = allegro_problem.hand
     t, q, th = palm_facing(hand, 0.03, -0.005)
-    res = Refiner(hand, box, problem=allegro_problem).refine_one(t, q, th)
+    res = Refiner(hand, box, dataclasses.replace(allegro_problem.config, retry_residual=0.0), problem=allegro_problem).refine_one(t, q, th)
     assert res["before"].penetration > 0.004
     assert res["after"].penetration <= allegro_problem.config.epsilon_m
     # the palm rests on the face, but no finger reaches the box when closing: nothing is held
     assert res["status"] == "no_contact"
+    # the retries (a grasp that is not ok is refined again) end within epsilon too
+    retried = Refiner(hand, box, problem=allegro_problem).refine_one(t, q, th)
+    assert retried["after"].penetration <= allegro_problem.config.epsilon_m and retried["outer_iterations"] > res["outer_iterations"]
 
 
 def spy_on_solves(ref) -> list:
@@ -770,7 +773,7 @@ def test_a_hand_takes_the_general_defaults_with_its_measured_departures():
     from optigrasp.solvers.config import HAND_DEFAULTS
 
     assert RefineConfig.for_hand("allegro") == RefineConfig()
-    assert RefineConfig.for_hand("shadow") == dataclasses.replace(RefineConfig(), lambda_opposition=30.0)
+    assert RefineConfig.for_hand("shadow") == dataclasses.replace(RefineConfig(), lambda_opposition=30.0, retry_oppositions=())
     leap = RefineConfig.for_hand(load_hand("leap"))
     assert leap == dataclasses.replace(RefineConfig(), **HAND_DEFAULTS["leap"]) != RefineConfig()
     assert RefineConfig.for_hand("leap", {"max_outer": 3}) == dataclasses.replace(leap, max_outer=3)

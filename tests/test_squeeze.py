@@ -154,10 +154,10 @@ def test_repair_solve_never_leaves_a_worse_grip():
 
 def test_a_grasp_whose_grip_does_not_balance_is_refined_again():
     """``retry_residual``: a grasp that does not end ok with its grip balanced below it is refined
-    once more from the prior with ``retry_lambda_opposition``; the retry is kept when it ends ok and
-    balances better (or the first attempt did not end ok), and both attempts' effort counts. A
-    grasp that balances is left as it is; with ``retry_residual`` 0, or the retry's weight equal
-    to the main one, nothing is retried."""
+    once more from the prior with each of ``retry_oppositions`` in turn, while the grasp kept still
+    does not; a retry is kept when it ends ok and balances better (or the grasp kept did not end
+    ok), and every attempt's effort counts. A grasp that balances is left as it is; the main
+    weight is never retried, and ``retry_residual`` 0 retries nothing."""
     import dataclasses
     import pathlib
 
@@ -172,32 +172,33 @@ def test_a_grasp_whose_grip_does_not_balance_is_refined_again():
     grasps = ds.load_shard(name, ds.shard_indices(name)[0]).grasps
     obj = load_object(name)
     cfg = RefineConfig()
-    assert cfg.retry_residual > 0 and cfg.retry_lambda_opposition != cfg.lambda_opposition
+    weights = cfg.retry_oppositions
+    assert cfg.retry_residual > 0 and len(weights) >= 2 and cfg.lambda_opposition not in weights
     first = Refiner(hand, obj, dataclasses.replace(cfg, retry_residual=0.0))  # the first attempt alone
-    second = Refiner(hand, obj, dataclasses.replace(cfg, retry_residual=0.0, lambda_opposition=cfg.retry_lambda_opposition))  # the retry alone
+    alone = {w: Refiner(hand, obj, dataclasses.replace(cfg, retry_residual=0.0, lambda_opposition=w)) for w in weights}  # each retry alone
     both = Refiner(hand, obj, cfg)
-    assert not Refiner(hand, obj, dataclasses.replace(cfg, lambda_opposition=cfg.retry_lambda_opposition))._retries()
+    assert Refiner(hand, obj, dataclasses.replace(cfg, lambda_opposition=weights[0]))._retry_weights() == weights[1:]
+    assert first._retry_weights() == () and Refiner(hand, obj, dataclasses.replace(cfg, retry_oppositions=()))._retry_weights() == ()
     seen = set()
     for i in range(len(grasps)):
         start = (grasps.wrist_pos[i] + [0.0, 0.0, 0.01], grasps.wrist_quat[i], grasps.joints[i])
         a, b = first.refine_one(*start), both.refine_one(*start)
-        if a["status"] == "ok" and a["grip_residual"] < cfg.retry_residual:
-            np.testing.assert_array_equal(b["joints"], a["joints"])
-            assert b["outer_iterations"] == a["outer_iterations"]
-            seen.add("balanced")
-            continue
-        c = second.refine_one(*start)
-        kept = c["status"] == "ok" and (a["status"] != "ok" or c["grip_residual"] < a["grip_residual"])
-        expected = c if kept else a
+        expected, effort, tried = a, a["outer_iterations"], 0
+        for w in weights:  # the chain of retries, replayed from each attempt alone
+            if expected["status"] == "ok" and expected["grip_residual"] < cfg.retry_residual:
+                break
+            c = alone[w].refine_one(*start)
+            effort, tried = effort + c["outer_iterations"], tried + 1
+            if c["status"] == "ok" and (expected["status"] != "ok" or c["grip_residual"] < expected["grip_residual"]):
+                expected = c
         np.testing.assert_array_equal(b["wrist_pos"], expected["wrist_pos"])
         np.testing.assert_array_equal(b["joints"], expected["joints"])
-        assert b["grip_residual"] == expected["grip_residual"]
-        assert b["outer_iterations"] == a["outer_iterations"] + c["outer_iterations"]
-        seen.add("kept" if kept else "not kept")
+        assert b["grip_residual"] == expected["grip_residual"] and b["outer_iterations"] == effort
+        seen.add("balanced" if not tried else "kept" if expected is not a else "not kept")
         if {"balanced", "kept"} <= seen:
             break
     assert {"balanced", "kept"} <= seen, seen
-    for bad in (dict(retry_residual=-0.1), dict(retry_lambda_opposition=-1.0)):
+    for bad in (dict(retry_residual=-0.1), dict(retry_oppositions=(30.0, -1.0))):
         with pytest.raises(InvalidConfig, match="retry"):
             RefineConfig(**bad)
 
