@@ -133,13 +133,13 @@ class RefineConfig:
     with ``lambda_opposition`` = the first of ``retry_oppositions``, and the retry is kept if it
     ends ``ok`` and its grip balances better (or the grasp kept so far did not end ``ok``); while
     the grasp kept still does not balance below ``retry_residual``, the next weight is tried the
-    same way. The two weights
-    settle on different contacts from the same start, and the one that balances is the one
-    that holds: on the CVAE's samples of the 65 validation objects (seeds 0 / 1, 520 grasps
-    each, judged on the true mesh), refined grasps under a residual of 0.05 passed the judge
-    87–92 % of the time, those of 0.2 and more 7–10 %; with the retry 80.0 / 71.7 % of the
-    refined grasps passed against 75.4 / 64.4 % without (docs/refinement.md). A weight equal to
-    ``lambda_opposition`` is skipped (the same solve); () turns the retry off as 0 does.
+    same way. Other weights settle on other contacts from the same start, and the attempt that
+    balances is the one that holds: on the CVAE's samples of the 65 validation objects (520
+    grasps per seed, judged on the true mesh), refined grasps under a residual of 0.05 passed
+    the judge 86–91 % of the time, those of 0.2 and more 7–10 %; with the retries 81.3 / 76.3 /
+    75.8 % of the refined grasps passed at seeds 0 / 1 / 2 against 75.4 / 66.0 / 66.7 % without,
+    for about 1.9× the IPOPT iterations (bench_prior.py, docs/refinement.md). A weight equal to
+    ``lambda_opposition`` is skipped (the same solve); () turns the retries off as 0 does.
     """
 
     contact_threshold_m: float = 0.02
