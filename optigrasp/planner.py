@@ -114,10 +114,10 @@ class PlanConfig:
             in 16–23 % less time per grasp; LEAP 91.7 against 94.4 % (one grasp of 36) in 4 %
             less, Shadow the same grasps. Single views keep the repair (without it 74.1 against
             76.5 % pooled over 648 grasps: docs/planner.md). Complete clouds keep the
-            refinement's retry (``retry_residual``, a second solve with a stronger opposition
-            term for a grasp whose grip does not balance): 91.5 / 91.9 / 91.9 % at seeds 0 / 1
-            / 2 against 94.2 / 88.5 / 88.8 % without it (716 against 706 of 780 grasps), for 16 %
-            fewer candidates per grasp.
+            refinement's retries (``retry_residual``, more solves with a stronger opposition
+            term for a grasp whose grip does not balance): 91.5 / 92.7 / 91.9 % at seeds 0 / 1
+            / 2 against 94.2 / 88.5 / 88.8 % without them (718 against 706 of 780 grasps), for
+            1.92–2.68 candidates per grasp against 2.75–3.52.
         partial_refine_fields: RefineConfig fields over ``refine_fields`` for a completed single
             view whose grasps are verified. Default: no retry (``retry_residual`` 0): with it
             single views of the 65 validation objects held 80.0 / 78.5 % at seeds 0 / 1 against
