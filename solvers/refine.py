@@ -53,6 +53,18 @@ _SQUEEZE_ANGLE_TOL = 0.5e-3  # rad: the squeeze search stops on a bracket this n
 _EFFORT = ("outer_iterations", "inner_iterations", "solver_seconds", "function_seconds")  # summed over a grasp's solves
 
 
+def _balances_better(new: dict, old: dict) -> bool:
+    """Whether solve ``new``'s grip leaves less residual than ``old``'s (any balanced grip beats none)."""
+    return new["grip_residual"] < old["grip_residual"] or (np.isnan(old["grip_residual"]) and np.isfinite(new["grip_residual"]))
+
+
+def _with_effort(kept: dict, first: dict, second: dict) -> dict:
+    """``kept`` (one of two solves of a grasp) carrying the effort of both."""
+    for key in _EFFORT:
+        kept[key] = first[key] + second[key]
+    return kept
+
+
 @dataclasses.dataclass(frozen=True)
 class RefineResult:
     """Refined grasps and what the refinement did to each (arrays of length K).
@@ -144,11 +156,8 @@ class Refiner:
             if best["status"] == "ok" and best["grip_residual"] < cfg.retry_residual:
                 break
             again = self._attempt(*self._retry_problem(weight), prior, before)
-            old, new = best["grip_residual"], again["grip_residual"]
-            keep = again if again["status"] == "ok" and (best["status"] != "ok" or new < old or (np.isnan(old) and np.isfinite(new))) else best
-            for key in _EFFORT:  # every attempt's effort counts
-                keep[key] = best[key] + again[key]
-            best = keep
+            better = again["status"] == "ok" and (best["status"] != "ok" or _balances_better(again, best))
+            best = _with_effort(again if better else best, best, again)
         best = self._synchronize(best)
         best["pregrasp"], best["pregrasp_penetration"] = self.pregrasp(best["wrist_pos"], best["wrist_quat"], best["joints"])
         best["seconds"] = time.perf_counter() - t_start
@@ -180,26 +189,19 @@ class Refiner:
         if cfg.squeeze == "balanced" and cfg.repair_residual > 0 and best["status"] == "ok" and not best["grip_residual"] < cfg.repair_residual:
             problem, lin2 = self._repair_problem()
             rep = self._finish(self._solve(problem, lin2, prior, best["state"], best["after"], cfg.repair_max_outer, cfg.repair_max_outer_recovery), before)
-            for key in _EFFORT:  # both solves' effort counts
-                rep[key] += best[key]
-            old, new = best["grip_residual"], rep["grip_residual"]
             # the wrench term can buy balance with fingers pushed into one another: a repair
             # must not leave the hand deeper in itself than it was
             deeper = rep["after"].self_penetration > max(cfg.self_epsilon_m, best["after"].self_penetration)
-            if rep["status"] == "ok" and not deeper and (new < old or (np.isnan(old) and np.isfinite(new))):
-                best = rep
-            else:
-                for key in _EFFORT:
-                    best[key] = rep[key]
+            better = rep["status"] == "ok" and not deeper and _balances_better(rep, best)
+            best = _with_effort(rep if better else best, best, rep)
         return best
 
-    def _retreat(self, prior: GraspState, before, best: dict, problem=None, lin=None) -> dict:
+    def _retreat(self, prior: GraspState, before, best: dict, problem, lin) -> dict:
         """``best`` (left in the object) solved once more from the first of
         ``config.retreat_tries`` that is free of the object:
         its closing joints opened toward the open posture and its wrist backed off along −palm
         normal. The new solve replaces ``best`` if it ends free; both solves' effort counts."""
         hand, cfg = self.hand, self.config
-        problem, lin = (self.problem, self.linearizer) if problem is None else (problem, lin)
         t, q, th = prior.wrist_pos, prior.wrist_quat, prior.theta
         n = hand.palm_normal_world(t, q, th)
         for opening, backoff in cfg.retreat_tries:
@@ -212,10 +214,7 @@ class Refiner:
         start = GraspState(prior.t0, prior.R0, -backoff * n, np.zeros(3), joints)
         start_check = lin.exact_check(start.wrist_pos, start.wrist_quat, start.theta)
         out = self._finish(self._solve(problem, lin, prior, start, start_check), before)
-        keep = out if self._free(out["after"]) else best
-        for key in _EFFORT:
-            keep[key] = out[key] + best[key]
-        return keep
+        return _with_effort(out if self._free(out["after"]) else best, best, out)
 
     def _repair_problem(self):
         if self._repair is None:
