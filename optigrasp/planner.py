@@ -359,9 +359,8 @@ class PlanConfig:
 
         for name in ("refine_fields", "complete_refine_fields", "partial_refine_fields"):
             object.__setattr__(self, name, tuple((str(k), v) for k, v in dict(getattr(self, name)).items()))
-        RefineConfig.from_dict(dict(self.refine_fields))  # a bad field fails here, before any work
-        RefineConfig.from_dict({**dict(self.refine_fields), **dict(self.complete_refine_fields)})
-        RefineConfig.from_dict({**dict(self.refine_fields), **dict(self.partial_refine_fields)})
+        for extra in ((), self.complete_refine_fields, self.partial_refine_fields):  # a bad field fails here, before any work
+            RefineConfig.from_dict({**dict(self.refine_fields), **dict(extra)})
         object.__setattr__(self, "verify_fields", tuple((str(k), tuple(v) if isinstance(v, list) else v) for k, v in dict(self.verify_fields).items()))
         if self.verify_fields:
             from optigrasp.evaluation.judge import JudgeConfig
