@@ -2,11 +2,13 @@
 
     python benchmarks/bench_plan.py [--objects validation] [--stride 4] [--num 4] [--rows complete,complete_told,complete_noverify,single,complete_w2]
                                     [--seed 0] [--judge-workers 2] [--refine-set NAME=JSON] [--plan-set NAME=JSON] [--json OUT.json]
-                                    [--save-grasps DIR]
+                                    [--depth-noise M] [--stray F] [--flying F] [--save-grasps DIR]
 
 For every ``--stride``-th object of ``--objects``: a **complete** cloud (2048 surface samples of
 the mesh, moved to a random rigid frame, seeded per object) and a **single** depth view
-(``partial_view``, camera frame, origin at the view's centroid). Each row plans ``--num`` grasps
+(``partial_view``, camera frame, origin at the view's centroid; ``--depth-noise`` adds Gaussian
+depth noise of that σ, m; ``--stray F`` adds F × N stray points to every cloud, uniform in its box grown by 2 cm;
+``--flying F`` gives a view mixed pixels at its outline). Each row plans ``--num`` grasps
 with ``plan_grasp`` (the shipped CVAE, the NLP) and a row's own settings:
 
 - ``complete``: complete clouds, verified in MuJoCo, one worker;
@@ -56,6 +58,28 @@ def random_rigid(rng):
     return T
 
 
+def flying_pixels(view, camera, share: float, rng) -> np.ndarray:
+    """Mixed pixels at the view's outline: ``share`` of the background pixels beside a seen one
+    return a depth between that one's and 10 cm behind it (cloud frame, as ``view.points``)."""
+    f = 0.5 * camera.height / np.tan(np.radians(camera.fovy_deg) / 2)
+    cam = view.points + view.centroid  # the camera frame
+    u = np.floor(f * cam[:, 0] / cam[:, 2] + camera.width / 2).astype(int)
+    v = np.floor(f * cam[:, 1] / cam[:, 2] + camera.height / 2).astype(int)
+    depth = np.full((camera.height + 2, camera.width + 2), np.nan)
+    depth[v + 1, u + 1] = cam[:, 2]
+    rows, cols, edge = [], [], []
+    for dv, du in ((0, 1), (0, -1), (1, 0), (-1, 0)):  # background pixels beside a seen one
+        nb = depth[1 + dv : camera.height + 1 + dv, 1 + du : camera.width + 1 + du]
+        r, c = np.nonzero(np.isnan(depth[1:-1, 1:-1]) & ~np.isnan(nb))
+        rows.append(r), cols.append(c), edge.append(nb[r, c])
+    r, c, z_edge = np.concatenate(rows), np.concatenate(cols), np.concatenate(edge)
+    _, first = np.unique(r * camera.width + c, return_index=True)
+    pick = rng.permutation(first)[: round(share * len(first))]
+    z = z_edge[pick] + rng.uniform(0.0, 0.10, len(pick))
+    ray = np.stack([(c[pick] + 0.5 - camera.width / 2) / f, (r[pick] + 0.5 - camera.height / 2) / f, np.ones(len(pick))], axis=1)
+    return ray * z[:, None] - view.centroid
+
+
 def main() -> int:
     parser = argparse.ArgumentParser()
     parser.add_argument("--hand", default="allegro")
@@ -67,6 +91,11 @@ def main() -> int:
     parser.add_argument("--judge-workers", type=int, default=2, help="processes for judging on the true mesh (not timed)")
     parser.add_argument("--refine-set", action="append", default=[], metavar="NAME=JSON", help="a RefineConfig field for every row, over PlanConfig's default refine_fields")
     parser.add_argument("--plan-set", action="append", default=[], metavar="NAME=JSON", help="a PlanConfig field (not refine_fields) for every row")
+    parser.add_argument("--depth-noise", type=float, default=0.0, metavar="M", help="standard deviation of the single views' depth noise, m")
+    parser.add_argument("--stray", type=float, default=0.0, metavar="F",
+                        help="add F × N stray points to every cloud, uniform in its bounding box grown by 2 cm")
+    parser.add_argument("--flying", type=float, default=0.0, metavar="F",
+                        help="share of the background pixels beside each single view's outline that return a depth up to 10 cm behind it")
     parser.add_argument("--json", type=pathlib.Path)
     parser.add_argument("--save-grasps", type=pathlib.Path, metavar="DIR", help="write each row's returned grasps (mesh frame) as DIR/ROW/OBJECT.npz")
     args = parser.parse_args()
@@ -84,7 +113,7 @@ def main() -> int:
     from optigrasp.evaluation.judge import judge
     from optigrasp.objects import load_object, object_path, resolve_object_names
     from optigrasp.provenance import provenance
-    from optigrasp.views import partial_view
+    from optigrasp.views import CameraConfig, partial_view
 
     hand = load_hand(args.hand)
     def fields(items):  # NAME=JSON items as a dict
@@ -100,8 +129,17 @@ def main() -> int:
         mesh = trimesh.load(object_path(name), force="mesh")
         points = np.asarray(trimesh.sample.sample_surface(mesh, 2048, seed=int(rng.integers(2**31)))[0])
         M = random_rigid(rng)
-        view = partial_view(mesh, seed=int(rng.integers(2**31)))
-        inputs[name] = {"complete": (points @ M[:3, :3].T + M[:3, 3], np.linalg.inv(M)), "single": (view.points, view.cloud_to_object)}
+        camera = CameraConfig(depth_noise_m=args.depth_noise)
+        view = partial_view(mesh, seed=int(rng.integers(2**31)), config=camera)
+        clouds = {"complete": points @ M[:3, :3].T + M[:3, 3], "single": view.points}
+        if args.flying > 0:
+            clouds["single"] = np.concatenate([view.points, flying_pixels(view, camera, args.flying, np.random.default_rng([args.seed, i, 3]))])
+        if args.stray > 0:  # stray points (segmentation leftovers, flying pixels), seeded per object and input
+            for k, (kind, pts) in enumerate(clouds.items()):
+                stray_rng = np.random.default_rng([args.seed, i, k + 1])
+                lo, hi = pts.min(axis=0) - 0.02, pts.max(axis=0) + 0.02
+                clouds[kind] = np.concatenate([pts, stray_rng.uniform(lo, hi, (round(args.stray * len(pts)), 3))])
+        inputs[name] = {"complete": (clouds["complete"], np.linalg.inv(M)), "single": (clouds["single"], view.cloud_to_object)}
     # warm-up: load the prior and build the refinement problem outside every row's time
     plan_grasp(inputs[names[0]]["complete"][0], hand=hand, num_grasps=1, verify=None, seed=args.seed)
     results = {}
