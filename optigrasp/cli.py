@@ -370,7 +370,8 @@ def _cmd_plan(args) -> int:
     meta = grasps.meta
     if args.json:
         print(json.dumps({"output": str(path), "status": grasps.status.tolist(), "score": grasps.score.tolist(),
-                          "seconds": meta["seconds"], "view": meta["view"], "render": args.render}))
+                          "seconds": meta["seconds"], "view": meta["view"], "stray_points_dropped": meta["stray_points_dropped"],
+                          "render": args.render}))
         return 0
     print(f"{len(grasps)} grasps of {meta['hand']} ({meta['view']['decided']} view, prior {meta['prior']}, refine {meta['refine']}, "
           f"verify {meta['verify']}) in {meta['seconds']['total']:.2f} s")

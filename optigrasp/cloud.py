@@ -21,7 +21,7 @@ import numpy as np
 
 from optigrasp.errors import InvalidPointCloud
 
-__all__ = ["PointCloud", "principal_frame", "MIN_POINTS", "MAX_EXTENT_M"]
+__all__ = ["PointCloud", "principal_frame", "stray_points", "MIN_POINTS", "MAX_EXTENT_M"]
 
 MIN_POINTS = 64
 MAX_EXTENT_M = 1.0
@@ -80,6 +80,32 @@ class PointCloud:
 
     def __repr__(self) -> str:
         return f"PointCloud({len(self)} points, extent {float((self.points.max(0) - self.points.min(0)).max()):.3f} m)"
+
+
+def stray_points(points, spacing_factor: float = 5.0) -> np.ndarray:
+    """(N,) bool: the points that lie apart from the surface the others sample.
+
+    A point is a stray when its second-nearest neighbour is farther than ``spacing_factor``
+    times the cloud's spacing (the median distance from a point to its nearest other point): a
+    surface sample, from a depth camera or a mesh, has two neighbours within a few spacings,
+    while a flying pixel or a segmentation leftover floats alone. The exceptions are a depth
+    view's sparsest points, where it meets its outline at a grazing angle (0.04 % of the
+    validation objects' views' points at 5). Groups of strays that lie together (a patch of
+    the table) are not found this way. A plain rule over scipy's k-d tree: the libraries at hand
+    (trimesh, scipy) have no outlier filter for clouds.
+
+    Args:
+        points: (N, 3), N >= 3.
+        spacing_factor: how many spacings away the second-nearest neighbour makes a stray.
+    """
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points, dtype=float)
+    d, _ = cKDTree(p).query(p, k=3)
+    apart = d[:, 1][d[:, 1] > 0]  # exact duplicates say nothing of the spacing
+    if len(apart) == 0:
+        return np.zeros(len(p), dtype=bool)
+    return d[:, 2] > spacing_factor * np.median(apart)
 
 
 def principal_frame(points: np.ndarray) -> np.ndarray:

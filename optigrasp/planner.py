@@ -6,7 +6,8 @@
 The stages, each timed (``grasps.meta["seconds"]``):
 
 1. **input**: the cloud is read (:func:`optigrasp.cloud_io.read_cloud` for a file) and validated
-   (:class:`~optigrasp.cloud.PointCloud`);
+   (:class:`~optigrasp.cloud.PointCloud`), and its stray points are dropped
+   (``stray_spacing_factor``, :func:`optigrasp.cloud.stray_points`);
 2. **view**: ``view="auto"`` scores how much of the cloud is visible from the camera's side, −z
    (:func:`optigrasp.views.camera_view_score`: a single view comes in its camera frame, as
    completion needs) and calls it a single view above ``SINGLE_VIEW_THRESHOLD``;
@@ -274,6 +275,18 @@ class PlanConfig:
         learned_steps: steps of the learned refinement (1–3; ``refine="learned"``, ``"learned+nlp"``).
         refine_checkpoint: the learned refinement's checkpoint (default: the shipped one).
         prior_checkpoint: a CVAE checkpoint of the hand (``prior="cvae"``; default: the shipped one).
+        stray_spacing_factor: a point whose second-nearest neighbour lies farther than this many
+            times the cloud's spacing is a stray (a flying pixel, a segmentation leftover) and is
+            dropped before planning (:func:`optigrasp.cloud.stray_points`; 0 keeps every point;
+            ``meta["stray_points_dropped"]`` says how many went). Every grasp keeps clear of every
+            point it is given, so a stray a few centimetres off the surface is an obstacle that
+            is not there. With 1 % of the points strays, uniform in the cloud's box grown by
+            2 cm, the 65 validation objects' single views held on the true mesh 37.3 % of the time
+            without the filter and 75.8 % with it (3 %: 11.9 and 75.8 %), complete clouds 34.6
+            and 91.2 % (seed 0; without strays 78.5 and 91.5 %). 2048 samples of a surface lose
+            no point to it; a depth view loses a few of its sparsest, at a grazing outline (0.04 %
+            of the views' points): single views without strays held 78.5 / 85.4 / 76.5 % at
+            seeds 0 / 1 / 2 with it against 80.4 / 86.5 / 77.7 % without (docs/planner.md).
     """
 
     candidates: int = 4
@@ -308,8 +321,11 @@ class PlanConfig:
     learned_steps: int = 2
     refine_checkpoint: str | None = None
     prior_checkpoint: str | None = None
+    stray_spacing_factor: float = 5.0
 
     def __post_init__(self):
+        if not (self.stray_spacing_factor == 0 or 2 <= self.stray_spacing_factor <= 100):
+            raise InvalidConfig(f"stray_spacing_factor must be 0 (keep every point) or in [2, 100]; got {self.stray_spacing_factor!r}")
         for name in ("candidates", "sampling_attempts"):
             check_count(name, getattr(self, name))
         if not (isinstance(self.extra_rounds, int) and 0 <= self.extra_rounds <= 10):
@@ -636,6 +652,15 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
 
     hand = load_hand(hand) if isinstance(hand, str) else hand
     points = PointCloud(_points(cloud, seed)).points
+    n_stray = 0
+    if config.stray_spacing_factor > 0:
+        from optigrasp.cloud import stray_points
+
+        stray = stray_points(points, config.stray_spacing_factor)
+        n_stray = int(stray.sum())
+        if n_stray:
+            points = PointCloud(points[~stray]).points
+            say(f"input: {n_stray} stray points dropped")
     lap("input", t0)
 
     t0 = time.perf_counter()
@@ -818,7 +843,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         "view": view_info, "config": dataclasses.asdict(config), "refine_fields": used_fields, "seconds": {**seconds, "total": total},
         "candidates": int(len(candidates)), "prior_rounds": rounds + 1, "candidates_processed": int(done), "verified_distinct": int(verified),
         "ipopt_iterations_mean": float(np.mean(iterations)) if iterations else None,
-        "cloud_points": int(len(points)), "provenance": provenance(),
+        "cloud_points": int(len(points)), "stray_points_dropped": n_stray, "provenance": provenance(),
     }
     say(f"returned {len(out)} grasps in {total:.2f} s")
     return dataclasses.replace(out, meta=meta)

@@ -13,3 +13,14 @@ def loss_before_and_after_a_step(loss, optimizer) -> tuple[float, float]:
     before.backward()
     optimizer.step()
     return before.item(), loss().item()
+
+
+def far_from(points, distance_m, rng, n=20):
+    """``n`` points of ``points``' box grown by 3 cm, each at least ``distance_m`` from every point."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    candidates = rng.uniform(points.min(0) - 0.03, points.max(0) + 0.03, (50 * n, 3))
+    far = candidates[cKDTree(points).query(candidates)[0] >= distance_m]
+    assert len(far) >= n
+    return far[:n]

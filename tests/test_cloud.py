@@ -65,3 +65,22 @@ def test_duplicates_are_dropped(good):
 def test_too_few_after_duplicates(good):
     with pytest.raises(InvalidPointCloud, match="distinct"):
         PointCloud(np.repeat(good[:10], 20, axis=0))
+
+
+def test_stray_points_are_found_and_surface_samples_kept(rng):
+    import trimesh
+
+    from optigrasp.cloud import stray_points
+    from optigrasp.objects import object_path
+    from optigrasp.views import CameraConfig, partial_view
+    from tests.fixtures import far_from
+
+    mesh = trimesh.load(object_path("mug_v00"), force="mesh")
+    surface = np.asarray(trimesh.sample.sample_surface(mesh, 2048, seed=3)[0])
+    assert not stray_points(surface).any()
+    for seed in range(3):  # a depth view (grazing parts, 2 mm of depth noise) and strays 1.5 cm or more off it
+        view = partial_view(mesh, seed=seed, config=CameraConfig(depth_noise_m=0.002 * (seed == 2))).points
+        assert stray_points(view).mean() < 0.005
+        stray = far_from(view, 0.015, rng)
+        flagged = stray_points(np.concatenate([view, stray]))
+        assert flagged[len(view):].all() and flagged[: len(view)].mean() < 0.005

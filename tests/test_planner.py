@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -419,6 +420,23 @@ def test_a_single_view_is_recognised(box_cloud):
         optigrasp.plan_grasp(view.points, completion="poisson")
 
 
+def test_stray_points_are_dropped_before_planning(box_cloud, rng):
+    from tests.fixtures import far_from
+
+    stray = far_from(box_cloud, 0.015, rng)  # 1.5 cm or more off the box: the plan is the plan of the box's own points
+    kwargs = dict(num_grasps=2, verify=None, seed=3)
+    clean = optigrasp.plan_grasp(box_cloud, **kwargs)
+    dirty = optigrasp.plan_grasp(np.concatenate([box_cloud, stray]), **kwargs)
+    assert clean.meta["stray_points_dropped"] == 0 and dirty.meta["stray_points_dropped"] == 20
+    assert dirty.meta["cloud_points"] == len(box_cloud)
+    np.testing.assert_array_equal(dirty.wrist_pos, clean.wrist_pos)
+    np.testing.assert_array_equal(dirty.joints, clean.joints)
+    kept = optigrasp.plan_grasp(np.concatenate([box_cloud, stray]), **kwargs, config=optigrasp.PlanConfig(stray_spacing_factor=0))
+    assert kept.meta["stray_points_dropped"] == 0 and kept.meta["cloud_points"] == len(box_cloud) + 20
+    with pytest.raises(InvalidConfig, match="stray_spacing_factor"):
+        optigrasp.PlanConfig(stray_spacing_factor=1.0)
+
+
 def test_a_completed_view_is_solid_behind_what_the_camera_sees():
     """The learned completion adds the far side: the prior's candidates then surround the object,
     and the grasps' geometry reaches behind the view (here: the box's hidden back face)."""
@@ -597,8 +615,9 @@ def test_plan_command_writes_grasps_and_bad_input_is_one_line(tmp_path, box_clou
     np.save(tmp_path / "box.npy", box_cloud)
     r = run("plan", str(tmp_path / "box.npy"), "--num", "2", "--no-verify", "--json")
     assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["stray_points_dropped"] == 0
     out = optigrasp.GraspSet.load(tmp_path / "box.grasps.npz")
-    assert len(out) == 2 and out.meta["verify"] is None
+    assert len(out) == 2 and out.meta["verify"] is None and out.meta["stray_points_dropped"] == 0
     np.save(tmp_path / "mm.npy", box_cloud * 1000)
     for args in (["plan", str(tmp_path / "mm.npy")], ["plan", str(tmp_path / "nothing.ply")],
                  ["plan", str(tmp_path / "box.npy"), "--hand", "barrett"], ["plan", str(tmp_path / "box.npy"), "--num", "0"]):
