@@ -2,14 +2,17 @@
 
     python benchmarks/bench_plan.py [--objects validation] [--stride 4] [--num 4] [--rows complete,complete_told,complete_noverify,single,complete_w2]
                                     [--seed 0] [--judge-workers 2] [--refine-set NAME=JSON] [--plan-set NAME=JSON] [--json OUT.json]
-                                    [--depth-noise M] [--stray F] [--flying F] [--save-grasps DIR]
+                                    [--depth-noise M] [--cloud-noise M] [--stray F] [--flying F] [--save-grasps DIR]
 
 For every ``--stride``-th object of ``--objects``: a **complete** cloud (2048 surface samples of
 the mesh, moved to a random rigid frame, seeded per object) and a **single** depth view
-(``partial_view``, camera frame, origin at the view's centroid; ``--depth-noise`` adds Gaussian
-depth noise of that σ, m; ``--stray F`` adds F × N stray points to every cloud, uniform in its box grown by 2 cm;
-``--flying F`` gives a view mixed pixels at its outline). Each row plans ``--num`` grasps
-with ``plan_grasp`` (the shipped CVAE, the NLP) and a row's own settings:
+(``partial_view``, camera frame, origin at the view's centroid). What a sensor adds, each seeded
+per object: ``--depth-noise M`` Gaussian depth noise of σ M (m) on the views, ``--cloud-noise M``
+isotropic noise of σ M on the complete clouds' points (as a cloud fused from several views),
+``--stray F`` F × N stray points on every cloud, uniform in its box grown by 2 cm, ``--flying F``
+mixed pixels at each view's outline (F of the background pixels beside it return a depth up to
+10 cm behind it). Each row plans ``--num`` grasps with ``plan_grasp`` (the shipped CVAE, the NLP)
+and a row's own settings:
 
 - ``complete``: complete clouds, verified in MuJoCo, one worker;
 - ``complete_told``: the same, told that the cloud is complete (``view="complete"``) instead of
@@ -92,6 +95,7 @@ def main() -> int:
     parser.add_argument("--refine-set", action="append", default=[], metavar="NAME=JSON", help="a RefineConfig field for every row, over PlanConfig's default refine_fields")
     parser.add_argument("--plan-set", action="append", default=[], metavar="NAME=JSON", help="a PlanConfig field (not refine_fields) for every row")
     parser.add_argument("--depth-noise", type=float, default=0.0, metavar="M", help="standard deviation of the single views' depth noise, m")
+    parser.add_argument("--cloud-noise", type=float, default=0.0, metavar="M", help="standard deviation of isotropic noise on the complete clouds' points, m")
     parser.add_argument("--stray", type=float, default=0.0, metavar="F",
                         help="add F × N stray points to every cloud, uniform in its bounding box grown by 2 cm")
     parser.add_argument("--flying", type=float, default=0.0, metavar="F",
@@ -99,6 +103,10 @@ def main() -> int:
     parser.add_argument("--json", type=pathlib.Path)
     parser.add_argument("--save-grasps", type=pathlib.Path, metavar="DIR", help="write each row's returned grasps (mesh frame) as DIR/ROW/OBJECT.npz")
     args = parser.parse_args()
+    for flag, value, high in (("--depth-noise", args.depth_noise, 0.02), ("--cloud-noise", args.cloud_noise, 0.02),
+                              ("--stray", args.stray, 1.0), ("--flying", args.flying, 1.0)):
+        if not 0 <= value <= high:
+            parser.error(f"{flag} must be in [0, {high:g}]; got {value:g}")
     rows = [r for r in args.rows.split(",") if r]
     unknown = sorted(set(rows) - set(ROWS))
     if unknown:
@@ -132,6 +140,8 @@ def main() -> int:
         camera = CameraConfig(depth_noise_m=args.depth_noise)
         view = partial_view(mesh, seed=int(rng.integers(2**31)), config=camera)
         clouds = {"complete": points @ M[:3, :3].T + M[:3, 3], "single": view.points}
+        if args.cloud_noise > 0:  # as a cloud fused from several views
+            clouds["complete"] = clouds["complete"] + np.random.default_rng([args.seed, i, 4]).normal(scale=args.cloud_noise, size=points.shape)
         if args.flying > 0:
             clouds["single"] = np.concatenate([view.points, flying_pixels(view, camera, args.flying, np.random.default_rng([args.seed, i, 3]))])
         if args.stray > 0:  # stray points (segmentation leftovers, flying pixels), seeded per object and input
