@@ -82,22 +82,27 @@ class PointCloud:
         return f"PointCloud({len(self)} points, extent {float((self.points.max(0) - self.points.min(0)).max()):.3f} m)"
 
 
-def stray_points(points, spacing_factor: float = 5.0) -> np.ndarray:
+def stray_points(points, spacing_factor: float = 5.0, min_group: int = 5) -> np.ndarray:
     """(N,) bool: the points that lie apart from the surface the others sample.
 
-    A point is a stray when its second-nearest neighbour is farther than ``spacing_factor``
-    times the cloud's spacing (the median distance from a point to its nearest other point): a
-    surface sample, from a depth camera or a mesh, has two neighbours within a few spacings,
-    while a flying pixel or a segmentation leftover floats alone. The exceptions are a depth
-    view's sparsest points, where it meets its outline at a grazing angle (0.04 % of the
-    validation objects' views' points at 5). Groups of strays that lie together (a patch of
-    the table) are not found this way. A plain rule over scipy's k-d tree: the libraries at hand
-    (trimesh, scipy) have no outlier filter for clouds.
+    The cloud's spacing is the median distance from a point to its nearest other point. A point
+    is a stray when its second-nearest neighbour lies farther than ``spacing_factor`` spacings
+    (a flying pixel or a segmentation leftover floats alone), or when it belongs to a group of
+    fewer than ``min_group`` points that no other point comes within ``spacing_factor``
+    spacings of (a few flying pixels beside each other at a like depth). A surface sample, from
+    a depth camera or a mesh, has neighbours within a few spacings and belongs to one large
+    group; the exceptions are a depth view's sparsest points, where it meets its outline at a
+    grazing angle (0.04 % of the validation objects' views' points). Large groups of strays (a
+    patch of the table) are not found this way. A plain rule over scipy's k-d tree and graph
+    components: the libraries at hand (trimesh, scipy) have no outlier filter for clouds.
 
     Args:
         points: (N, 3), N >= 3.
-        spacing_factor: how many spacings away the second-nearest neighbour makes a stray.
+        spacing_factor: the reach, in spacings, of a point's neighbours and of a group's links.
+        min_group: the fewest points of a group that is not strays (1: no group is).
     """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
     p = np.asarray(points, dtype=float)
@@ -105,7 +110,15 @@ def stray_points(points, spacing_factor: float = 5.0) -> np.ndarray:
     apart = d[:, 1][d[:, 1] > 0]  # exact duplicates say nothing of the spacing
     if len(apart) == 0:
         return np.zeros(len(p), dtype=bool)
-    return d[:, 2] > spacing_factor * np.median(apart)
+    reach = spacing_factor * float(np.median(apart))
+    stray = d[:, 2] > reach
+    rest = np.flatnonzero(~stray)
+    if min_group > 1 and len(rest):
+        pairs = cKDTree(p[rest]).query_pairs(reach, output_type="ndarray")
+        links = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(rest), len(rest)))
+        _, group = connected_components(links, directed=False)
+        stray[rest[np.bincount(group)[group] < min_group]] = True
+    return stray
 
 
 def principal_frame(points: np.ndarray) -> np.ndarray:

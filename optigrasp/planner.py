@@ -276,17 +276,19 @@ class PlanConfig:
         refine_checkpoint: the learned refinement's checkpoint (default: the shipped one).
         prior_checkpoint: a CVAE checkpoint of the hand (``prior="cvae"``; default: the shipped one).
         stray_spacing_factor: a point whose second-nearest neighbour lies farther than this many
-            times the cloud's spacing is a stray (a flying pixel, a segmentation leftover) and is
+            times the cloud's spacing, or one of a group of fewer than 5 points that nothing
+            else comes that near, is a stray (a flying pixel, a segmentation leftover) and is
             dropped before planning (:func:`optigrasp.cloud.stray_points`; 0 keeps every point;
             ``meta["stray_points_dropped"]`` says how many went). Every grasp keeps clear of every
             point it is given, so a stray a few centimetres off the surface is an obstacle that
-            is not there. With 1 % of the points strays, uniform in the cloud's box grown by
-            2 cm, the 65 validation objects' single views held on the true mesh 37.3 % of the time
-            without the filter and 75.8 % with it (3 %: 11.9 and 75.8 %), complete clouds 34.6
-            and 91.2 % (seed 0; without strays 78.5 and 91.5 %). 2048 samples of a surface lose
-            no point to it; a depth view loses a few of its sparsest, at a grazing outline (0.04 %
-            of the views' points): single views without strays held 78.5 / 85.4 / 76.5 % at
-            seeds 0 / 1 / 2 with it against 80.4 / 86.5 / 77.7 % without (docs/planner.md).
+            is not there. Single views of the 65 validation objects (seed 0) held on the true
+            mesh 37.3 % of the time without the filter and 74.6 % with it when 1 % of their
+            points were strays, uniform in the view's box grown by 2 cm, 39.2 and 77.7 % with
+            flying pixels at the outline; complete clouds with 1 % strays 34.6 and 91.2 %.
+            2048 samples of a surface lose no point to it; a depth view loses a few of its
+            sparsest, at a grazing outline (0.05 % of the views' points): clean single views held
+            78.5 / 84.6 / 78.1 % at seeds 0 / 1 / 2 with it against 80.4 / 86.5 / 77.7 % without
+            (docs/planner.md).
     """
 
     candidates: int = 4

@@ -84,3 +84,19 @@ def test_stray_points_are_found_and_surface_samples_kept(rng):
         stray = far_from(view, 0.015, rng)
         flagged = stray_points(np.concatenate([view, stray]))
         assert flagged[len(view):].all() and flagged[: len(view)].mean() < 0.005
+
+
+def test_a_small_group_of_strays_is_found_and_a_large_one_kept(rng):
+    from optigrasp.cloud import stray_points
+
+    p = rng.normal(size=(2000, 3))
+    sphere = 0.04 * p / np.linalg.norm(p, axis=1, keepdims=True)
+    spacing = np.median(np.sort(np.linalg.norm(sphere[:200, None] - sphere[None], axis=2), axis=1)[:, 1])
+    # three points beside each other, 3 cm off the sphere: each has two near neighbours, the group is small
+    group = np.array([0.07, 0.0, 0.0]) + spacing * np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    flagged = stray_points(np.concatenate([sphere, group]))
+    assert flagged[len(sphere):].all() and not flagged[: len(sphere)].any()
+    assert not stray_points(np.concatenate([sphere, group]), min_group=1)[len(sphere):].any()
+    # a second sphere of 200 points is a group of its own, not strays
+    other = np.array([0.2, 0.0, 0.0]) + 0.01 * p[:200] / np.linalg.norm(p[:200], axis=1, keepdims=True)
+    assert not stray_points(np.concatenate([sphere, other])).any()
