@@ -92,7 +92,7 @@ def stray_points(points, spacing_factor: float = 5.0, min_group: int = 5) -> np.
     spacings of (a few flying pixels beside each other at a like depth). A surface sample, from
     a depth camera or a mesh, has neighbours within a few spacings and belongs to one large
     group; the exceptions are a depth view's sparsest points, where it meets its outline at a
-    grazing angle (0.04 % of the validation objects' views' points). Large groups of strays (a
+    grazing angle (0.05 % of the validation objects' views' points). Large groups of strays (a
     patch of the table) are not found this way. A plain rule over scipy's k-d tree and graph
     components: the libraries at hand (trimesh, scipy) have no outlier filter for clouds.
 

@@ -59,7 +59,7 @@ import numpy as np
 
 from optigrasp.checks import check_count, check_workers
 from optigrasp.cloud import PointCloud
-from optigrasp.errors import InvalidConfig
+from optigrasp.errors import InvalidConfig, InvalidPointCloud
 
 __all__ = ["plan_grasp", "PlanConfig", "PRIORS", "REFINERS", "VIEWS", "COMPLETIONS"]
 
@@ -661,7 +661,11 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         stray = stray_points(points, config.stray_spacing_factor)
         n_stray = int(stray.sum())
         if n_stray:
-            points = PointCloud(points[~stray]).points
+            try:
+                points = PointCloud(points[~stray]).points
+            except InvalidPointCloud as e:
+                raise InvalidPointCloud(f"{e}, after {n_stray} stray points were dropped "
+                                        "(PlanConfig(stray_spacing_factor=0) keeps every point)") from None
             say(f"input: {n_stray} stray points dropped")
     lap("input", t0)
 

@@ -435,6 +435,12 @@ def test_stray_points_are_dropped_before_planning(box_cloud, rng):
     assert kept.meta["stray_points_dropped"] == 0 and kept.meta["cloud_points"] == len(box_cloud) + 20
     with pytest.raises(InvalidConfig, match="stray_spacing_factor"):
         optigrasp.PlanConfig(stray_spacing_factor=1.0)
+    # too few points left once the strays are gone: the error says why
+    corner = box_cloud[np.argsort(np.linalg.norm(box_cloud - box_cloud.max(axis=0), axis=1))[:60]]
+    direction = rng.normal(size=(20, 3))
+    apart = corner.mean(axis=0) + 0.1 * direction / np.linalg.norm(direction, axis=1, keepdims=True)
+    with pytest.raises(InvalidPointCloud, match="60 distinct points.*after 20 stray points were dropped"):
+        optigrasp.plan_grasp(np.concatenate([corner, apart]), **kwargs)
 
 
 def test_a_completed_view_is_solid_behind_what_the_camera_sees():
