@@ -106,18 +106,19 @@ def stray_points(points, spacing_factor: float = 5.0, min_group: int = 5) -> np.
     from scipy.spatial import cKDTree
 
     p = np.asarray(points, dtype=float)
-    d, _ = cKDTree(p).query(p, k=3)
+    tree = cKDTree(p)
+    d, _ = tree.query(p, k=3)
     apart = d[:, 1][d[:, 1] > 0]  # exact duplicates say nothing of the spacing
     if len(apart) == 0:
         return np.zeros(len(p), dtype=bool)
     reach = spacing_factor * float(np.median(apart))
     stray = d[:, 2] > reach
-    rest = np.flatnonzero(~stray)
-    if min_group > 1 and len(rest):
-        pairs = cKDTree(p[rest]).query_pairs(reach, output_type="ndarray")
-        links = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(rest), len(rest)))
+    if min_group > 1:
+        pairs = tree.query_pairs(reach, output_type="ndarray")
+        pairs = pairs[~stray[pairs].any(axis=1)]  # links between the points kept so far
+        links = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(p), len(p)))
         _, group = connected_components(links, directed=False)
-        stray[rest[np.bincount(group)[group] < min_group]] = True
+        stray |= np.bincount(group)[group] < min_group
     return stray
 
 
