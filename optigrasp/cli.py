@@ -358,15 +358,13 @@ def _cmd_plan(args) -> int:
                         time_budget_s=args.time_budget, workers=args.workers, progress=say)
     src = pathlib.Path(args.input)
     path = grasps.save(args.out or src.with_name(f"{src.stem}.grasps.npz"))
-    if args.render:
-        from optigrasp.cloud_io import read_cloud
+    if args.render and len(grasps):  # on what they were planned on: strays dropped, a single view completed
         from optigrasp.evaluation.render import render_grid, save_png
-        from optigrasp.geometry import ObjectGeometry
         from optigrasp.hands import load_hand
+        from optigrasp.planner import planning_cloud
 
-        if len(grasps):
-            obj = ObjectGeometry.from_cloud(read_cloud(args.input, seed=args.seed))
-            save_png(render_grid(load_hand(args.hand), obj, grasps, 4, 2, 800, 600), args.render)
+        obj = planning_cloud(args.input, view=view, completion=args.completion, seed=args.seed).geometry
+        save_png(render_grid(load_hand(args.hand), obj, grasps, 4, 2, 800, 600), args.render)
     meta = grasps.meta
     if args.json:
         print(json.dumps({"output": str(path), "status": grasps.status.tolist(), "score": grasps.score.tolist(),
@@ -550,7 +548,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-budget", type=_positive_float, help="seconds after which no new candidates are started")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=_positive_int, default=1)
-    p.add_argument("--render", metavar="PNG", help="also write a picture of the best grasps on the cloud's geometry")
+    p.add_argument("--render", metavar="PNG", help="also write a picture of the best grasps on what they were planned on "
+                   "(the cloud without its stray points; a single view completed)")
     p.add_argument("--json", action="store_true", help="print one JSON line (no progress)")
     p.set_defaults(func=_cmd_plan)
 

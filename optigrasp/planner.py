@@ -29,6 +29,8 @@ The stages, each timed (``grasps.meta["seconds"]``):
 7. **verify**: each refined grasp replayed in MuJoCo against the cloud's geometry
    (``verify="mujoco"``, the fc protocol), or not (``verify=None``).
 
+Stages 1–4 are :func:`planning_cloud`: what the grasps are planned on.
+
 Candidates are refined one at a time, in order, and each one the refinement calls ok is
 replayed, until ``num_grasps`` distinct grasps are verified, the candidates run out (after
 ``extra_rounds`` more draws from the prior), or ``time_budget_s`` has passed (the candidates under
@@ -606,6 +608,88 @@ class _Stages:
         _STAGES.clear()
 
 
+@dataclasses.dataclass(frozen=True)
+class PlanningCloud:
+    """What a plan is made on (:func:`planning_cloud`): the stages before the prior."""
+
+    points: np.ndarray  # the input cloud, validated, its stray points dropped
+    stray_points_dropped: int
+    view: dict  # asked, decided, camera_view_score, completed, completion
+    guessed: np.ndarray  # a completed view as the completion gave it; else ``points``
+    planned_on: np.ndarray  # the points the prior samples on (a completion carved and widened)
+    geometry: object  # the ObjectGeometry refined and verified on
+    completion_model: object | None  # the learned completion network, if it was used
+    seconds: dict  # per stage: input, view, completion, geometry
+
+
+def planning_cloud(cloud, *, view: str = "auto", completion: str = "learned", seed: int = 0, config: PlanConfig | None = None,
+                   progress=None) -> PlanningCloud:
+    """The input, view, completion and geometry stages of :func:`plan_grasp` (its arguments of
+    the same names): what the grasps are planned on, e.g. to draw them on it."""
+    config = config or PlanConfig()
+    _choice("view", view, VIEWS)
+    _choice("completion", completion, COMPLETIONS)
+    say = progress or (lambda line: None)
+    seconds: dict[str, float] = {}
+
+    def lap(stage: str, t0: float) -> None:
+        seconds[stage] = seconds.get(stage, 0.0) + time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    points = PointCloud(_points(cloud, seed)).points
+    n_stray = 0
+    if config.stray_spacing_factor > 0:
+        from optigrasp.cloud import stray_points
+
+        stray = stray_points(points, config.stray_spacing_factor)
+        n_stray = int(stray.sum())
+        if n_stray:
+            try:
+                points = PointCloud(points[~stray]).points
+            except InvalidPointCloud as e:
+                raise InvalidPointCloud(f"{e}, after {n_stray} stray points were dropped "
+                                        "(PlanConfig(stray_spacing_factor=0) keeps every point)") from None
+            say(f"input: {n_stray} stray points dropped")
+    lap("input", t0)
+
+    t0 = time.perf_counter()
+    from optigrasp.views import SINGLE_VIEW_THRESHOLD, camera_view_score
+
+    score = camera_view_score(points)
+    single = score >= SINGLE_VIEW_THRESHOLD
+    decided = view if view != "auto" else ("partial" if single else "complete")
+    completed = decided == "partial" and completion != "none"
+    view_info = {"asked": view, "decided": decided, "camera_view_score": score, "completed": completed,
+                 "completion": completion if decided == "partial" else None}
+    lap("view", t0)
+    say(f"view: {decided} ({100 * score:.0f} % visible from the camera's side)")
+
+    t0 = time.perf_counter()
+    guessed, completion_model = points, None  # guessed: the completion as the network or the method gave it
+    if completed:
+        from optigrasp.prior.completion import complete_view, load_completion
+
+        completion_model = load_completion(config.completion_checkpoint) if completion == "learned" else None
+        guessed = complete_view(points, completion, seed=seed, model=completion_model)
+        say(f"completion: {len(points)} view points + {len(guessed) - len(points)} completed ({completion})")
+    lap("completion", t0)
+
+    t0 = time.perf_counter()
+    from optigrasp.geometry import ObjectGeometry
+
+    planned_on = _carved_and_widened(guessed, points, config) if completed else points
+    solid = planned_on  # the points the geometry is built from
+    if config.surface_offset_m > 0 and not completed:
+        from optigrasp.geometry import cloud_normals
+
+        solid_pts, solid_normals = cloud_normals(planned_on, config=config.cloud_geometry_config())
+        solid = solid_pts + config.surface_offset_m * solid_normals
+    geometry = ObjectGeometry.from_cloud(solid, config=config.cloud_geometry_config())
+    lap("geometry", t0)
+    say(f"geometry: {len(geometry.pieces)} convex pieces")
+    return PlanningCloud(points, n_stray, view_info, guessed, planned_on, geometry, completion_model, seconds)
+
+
 def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto", completion: str = "learned", prior: str = "cvae",
                refine: str = "nlp", verify: str | None = "mujoco", seed: int = 0, time_budget_s: float | None = None, workers: int = 1,
                config: PlanConfig | None = None, progress=None):
@@ -649,63 +733,16 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     def lap(stage: str, t0: float) -> None:
         seconds[stage] = seconds.get(stage, 0.0) + time.perf_counter() - t0
 
-    t0 = time.perf_counter()
     from optigrasp.hands import load_hand
 
+    t0 = time.perf_counter()
     hand = load_hand(hand) if isinstance(hand, str) else hand
-    points = PointCloud(_points(cloud, seed)).points
-    n_stray = 0
-    if config.stray_spacing_factor > 0:
-        from optigrasp.cloud import stray_points
-
-        stray = stray_points(points, config.stray_spacing_factor)
-        n_stray = int(stray.sum())
-        if n_stray:
-            try:
-                points = PointCloud(points[~stray]).points
-            except InvalidPointCloud as e:
-                raise InvalidPointCloud(f"{e}, after {n_stray} stray points were dropped "
-                                        "(PlanConfig(stray_spacing_factor=0) keeps every point)") from None
-            say(f"input: {n_stray} stray points dropped")
     lap("input", t0)
-
-    t0 = time.perf_counter()
-    from optigrasp.views import SINGLE_VIEW_THRESHOLD, camera_view_score
-
-    score = camera_view_score(points)
-    single = score >= SINGLE_VIEW_THRESHOLD
-    decided = view if view != "auto" else ("partial" if single else "complete")
-    completed = decided == "partial" and completion != "none"
-    view_info = {"asked": view, "decided": decided, "camera_view_score": score, "completed": completed,
-                 "completion": completion if decided == "partial" else None}
-    lap("view", t0)
-    say(f"view: {decided} ({100 * score:.0f} % visible from the camera's side)")
-
-    t0 = time.perf_counter()
-    planned_on = points
-    if completed:
-        from optigrasp.prior.completion import complete_view, load_completion
-
-        completion_model = load_completion(config.completion_checkpoint) if completion == "learned" else None
-        planned_on = complete_view(points, completion, seed=seed, model=completion_model)
-        say(f"completion: {len(points)} view points + {len(planned_on) - len(points)} completed ({completion})")
-    lap("completion", t0)
-
-    t0 = time.perf_counter()
-    from optigrasp.geometry import ObjectGeometry
-
-    guessed = planned_on  # the completion as the network or the method gave it
-    if completed:
-        planned_on = _carved_and_widened(guessed, points, config)
-    solid = planned_on  # the points the geometry is built from
-    if config.surface_offset_m > 0 and not completed:
-        from optigrasp.geometry import cloud_normals
-
-        solid_pts, solid_normals = cloud_normals(planned_on, config=config.cloud_geometry_config())
-        solid = solid_pts + config.surface_offset_m * solid_normals
-    geometry = ObjectGeometry.from_cloud(solid, config=config.cloud_geometry_config())
-    lap("geometry", t0)
-    say(f"geometry: {len(geometry.pieces)} convex pieces")
+    made = planning_cloud(cloud, view=view, completion=completion, seed=seed, config=config, progress=say)
+    for stage, took in made.seconds.items():
+        seconds[stage] = seconds.get(stage, 0.0) + took
+    points, guessed, planned_on, geometry = made.points, made.guessed, made.planned_on, made.geometry
+    view_info, completed, completion_model, n_stray = made.view, made.view["completed"], made.completion_model, made.stray_points_dropped
 
     t0 = time.perf_counter()
     n_candidates = config.candidates * int(num_grasps)
@@ -754,6 +791,9 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
 
         judge = Judge(hand, geometry, config.verification_judge_config(partial=completed))
         if completed:  # other guesses at the hidden side a verified grasp must also hold on
+            from optigrasp.geometry import ObjectGeometry
+            from optigrasp.prior.completion import complete_view
+
             t0 = time.perf_counter()
             others = [_carved_and_widened(guessed, points, config, depth_scale=f) for f in config.partial_verify_depth_scales]
             for roll in config.partial_verify_rolls_deg if completion == "learned" else ():

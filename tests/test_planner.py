@@ -443,6 +443,37 @@ def test_stray_points_are_dropped_before_planning(box_cloud, rng):
         optigrasp.plan_grasp(np.concatenate([corner, apart]), **kwargs)
 
 
+def test_planning_cloud_is_what_the_plan_is_made_on(box_cloud, rng, tmp_path):
+    """``planning_cloud``: the stages before the prior, as ``plan_grasp`` runs them (strays
+    dropped, a single view completed behind what the camera saw); ``plan --render`` draws the
+    grasps on it."""
+    from optigrasp.objects import object_path
+    from optigrasp.planner import planning_cloud
+    from optigrasp.views import partial_view
+    from tests.fixtures import far_from
+
+    made = planning_cloud(np.concatenate([box_cloud, far_from(box_cloud, 0.015, rng)]))
+    assert made.stray_points_dropped == 20 and len(made.points) == len(box_cloud) and made.view["decided"] == "complete"
+    clean = planning_cloud(box_cloud)
+    assert len(made.geometry.pieces) == len(clean.geometry.pieces)
+    np.testing.assert_array_equal(made.planned_on, clean.planned_on)
+
+    view = partial_view(trimesh.load(object_path("box_v00"), force="mesh"), seed=1)
+    completed = planning_cloud(view.points)
+    assert completed.view["decided"] == "partial" and completed.view["completed"]
+    assert len(completed.planned_on) > len(view.points)
+    depth = lambda pts: np.ptp(pts[:, 2])  # along the viewing axis: the completion reaches behind the view
+    assert depth(completed.planned_on) > depth(view.points) + 0.01
+    with pytest.raises(InvalidConfig, match="completion"):
+        planning_cloud(view.points, completion="guess")
+
+    np.save(tmp_path / "view.npy", view.points)
+    r = run("plan", str(tmp_path / "view.npy"), "--num", "1", "--no-verify", "--render", str(tmp_path / "p.png"), "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["render"] == str(tmp_path / "p.png")
+    assert (tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_a_completed_view_is_solid_behind_what_the_camera_sees():
     """The learned completion adds the far side: the prior's candidates then surround the object,
     and the grasps' geometry reaches behind the view (here: the box's hidden back face)."""
