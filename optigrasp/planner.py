@@ -417,8 +417,8 @@ class PlanConfig:
 
         base = JudgeConfig()
         share = self.partial_other_tolerance if other else self.partial_verify_tolerance if partial else self.verify_tolerance
-        return dataclasses.replace(self.settled_judge_config(base), max_translation_m=share * base.max_translation_m,
-                                   max_rotation_deg=share * base.max_rotation_deg, **dict(self.verify_fields))
+        limits = {"max_translation_m": share * base.max_translation_m, "max_rotation_deg": share * base.max_rotation_deg}
+        return dataclasses.replace(self.settled_judge_config(base), **{**limits, **dict(self.verify_fields)})
 
 
 def _choice(name: str, value, choices) -> None:

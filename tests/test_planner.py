@@ -111,6 +111,11 @@ def test_verification_allows_the_share_of_the_judges_limits_asked_for(box_cloud)
     assert [judge.rows(slippery.subset([i]), metrics=False)[0]["success"] for i in replayed] == [slippery.status[i] == "verified" for i in replayed]
     with pytest.raises(InvalidConfig, match="not JudgeConfig fields"):
         optigrasp.PlanConfig(verify_fields=(("friction_coefficient", 0.5),))
+    # a limit given in verify_fields is the limit, over the tolerance's share of the protocol's
+    tight = optigrasp.PlanConfig(verify_tolerance=0.5, verify_fields=(("max_rotation_deg", 9.0),))
+    assert tight.verification_judge_config().max_rotation_deg == 9.0
+    assert tight.verification_judge_config().max_translation_m == pytest.approx(0.025)
+    assert tight.verification_judge_config(partial=True).max_rotation_deg == 9.0
 
 
 def test_a_completed_view_is_verified_at_its_own_share_of_the_limits(box_cloud):
