@@ -2,7 +2,8 @@
 
     python benchmarks/bench_plan.py [--objects validation] [--stride 4] [--num 4] [--rows complete,complete_told,complete_noverify,single,complete_w2]
                                     [--seed 0] [--judge-workers 2] [--refine-set NAME=JSON] [--plan-set NAME=JSON] [--json OUT.json]
-                                    [--depth-noise M] [--cloud-noise M] [--stray F] [--flying F] [--save-grasps DIR]
+                                    [--depth-noise M] [--cloud-noise M] [--stray F] [--flying F] [--object-scale S]
+                                    [--save-grasps DIR]
 
 For every ``--stride``-th object of ``--objects``: a **complete** cloud (2048 surface samples of
 the mesh, moved to a random rigid frame, seeded per object) and a **single** depth view
@@ -11,7 +12,9 @@ per object: ``--depth-noise M`` Gaussian depth noise of σ M (m) on the views, `
 isotropic noise of σ M on the complete clouds' points (as a cloud fused from several views),
 ``--stray F`` F × N stray points on every cloud, uniform in its box grown by 2 cm, ``--flying F``
 mixed pixels at each view's outline (F of the background pixels beside it return a depth up to
-10 cm behind it). Each row plans ``--num`` grasps with ``plan_grasp`` (the shipped CVAE, the NLP)
+10 cm behind it). ``--object-scale S`` makes every object S times as large (its mesh, clouds, views
+and the convex pieces it is judged on) to see how the planner fares on smaller or larger objects
+than the sets hold. Each row plans ``--num`` grasps with ``plan_grasp`` (the shipped CVAE, the NLP)
 and a row's own settings:
 
 - ``complete``: complete clouds, verified in MuJoCo, one worker;
@@ -100,6 +103,7 @@ def main() -> int:
                         help="add F × N stray points to every cloud, uniform in its bounding box grown by 2 cm")
     parser.add_argument("--flying", type=float, default=0.0, metavar="F",
                         help="share of the background pixels beside each single view's outline that return a depth up to 10 cm behind it")
+    parser.add_argument("--object-scale", type=float, default=1.0, metavar="S", help="make every object S times as large (clouds, views and the judged geometry)")
     parser.add_argument("--json", type=pathlib.Path)
     parser.add_argument("--save-grasps", type=pathlib.Path, metavar="DIR", help="write each row's returned grasps (mesh frame) as DIR/ROW/OBJECT.npz")
     args = parser.parse_args()
@@ -107,6 +111,8 @@ def main() -> int:
                               ("--stray", args.stray, 1.0), ("--flying", args.flying, 1.0)):
         if not 0 <= value <= high:
             parser.error(f"{flag} must be in [0, {high:g}]; got {value:g}")
+    if not 0.3 <= args.object_scale <= 3:
+        parser.error(f"--object-scale must be in [0.3, 3]; got {args.object_scale:g}")
     rows = [r for r in args.rows.split(",") if r]
     unknown = sorted(set(rows) - set(ROWS))
     if unknown:
@@ -135,6 +141,7 @@ def main() -> int:
     for i, name in enumerate(names):
         rng = np.random.default_rng([args.seed, i])
         mesh = trimesh.load(object_path(name), force="mesh")
+        mesh.apply_scale(args.object_scale)
         points = np.asarray(trimesh.sample.sample_surface(mesh, 2048, seed=int(rng.integers(2**31)))[0])
         M = random_rigid(rng)
         camera = CameraConfig(depth_noise_m=args.depth_noise)
@@ -173,7 +180,8 @@ def main() -> int:
                 if args.save_grasps:
                     (args.save_grasps / row).mkdir(parents=True, exist_ok=True)
                     in_mesh.save(args.save_grasps / row / f"{name}.npz")
-                v = judge(hand, load_object(name), in_mesh, workers=args.judge_workers)
+                truth = load_object(name) if args.object_scale == 1 else load_object(name).scaled(args.object_scale)
+                v = judge(hand, truth, in_mesh, workers=args.judge_workers)
                 rec["success"].extend(v.success.tolist())
                 rec["verified"].extend((g.status == "verified").tolist())
                 rec["pen_mm"].extend(v.penetration_depth_mm.tolist())

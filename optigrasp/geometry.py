@@ -443,6 +443,23 @@ class ObjectGeometry:
         return g
 
 
+    def scaled(self, factor: float) -> "ObjectGeometry":
+        """The same geometry ``factor`` times as large about the frame's origin (the convex
+        pieces a decomposition of the scaled mesh would give, as coacd works on a normalised mesh)."""
+        if not (isinstance(factor, (int, float)) and 0.1 <= factor <= 10):
+            raise InvalidConfig(f"a geometry's scale factor must be a number in [0.1, 10]; got {factor!r}")
+        f = float(factor)
+        mesh = None
+        if self.mesh is not None:
+            mesh = self.mesh.copy()
+            mesh.apply_scale(f)
+        pieces = [ConvexPiece.from_points(p.vertices * f) for p in self.pieces]
+        g = ObjectGeometry(self.name, mesh, pieces, self.surface_points * f, self.surface_normals, self.conservative, self.timings, self.spacing * f)
+        if hasattr(self, "voxel_pitch"):
+            g.voxel_pitch = self.voxel_pitch * f
+        return g
+
+
 def _cloud_solid_and_normals(points, viewpoint, config: CloudGeometryConfig):
     """The first two steps of :meth:`ObjectGeometry.from_cloud`: the validated points, the cloud's
     principal frame (axes, centre), the points in it, the voxel pitch and origin, the solid, the

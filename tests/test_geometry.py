@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from optigrasp.errors import InvalidMesh
+from optigrasp.errors import InvalidConfig, InvalidMesh
 from optigrasp.geometry import ObjectGeometry
 from optigrasp.rotations import pose_to_matrix, random_quat
 
@@ -138,6 +138,18 @@ def test_moved_mesh_geometry_is_moved(rng):
     p_moved = p @ T[:3, :3].T + T[:3, 3]
     np.testing.assert_allclose(moved.query(p_moved).distance, g.query(p).distance, atol=1e-12)
     np.testing.assert_array_equal(moved.contains(p_moved), g.contains(p))
+
+
+def test_scaled_geometry_is_scaled(rng):
+    g = ObjectGeometry.from_mesh(l_shape())
+    big = g.scaled(1.5)
+    p = rng.uniform(-0.06, 0.06, size=(500, 3))
+    np.testing.assert_allclose(big.query(1.5 * p).distance, 1.5 * g.query(p).distance, atol=1e-12)
+    np.testing.assert_array_equal(big.contains(1.5 * p), g.contains(p))
+    assert big.pieces_volume == pytest.approx(1.5**3 * g.pieces_volume)
+    np.testing.assert_allclose(big.mesh.extents, 1.5 * g.mesh.extents)
+    with pytest.raises(InvalidConfig, match="scale factor"):
+        g.scaled(0)
 
 
 # ---------------------------------------------------------------------- geometry from clouds
