@@ -207,7 +207,9 @@ class PlanConfig:
         verify_tolerance: share of the judge's limits (5 cm, 15°) that verification allows the
             object to move under the pushes. 1 (the default): the protocol's own. Verification
             runs on the cloud's geometry, not the true object: a grasp that holds there with room to
-            spare holds on the true mesh more often (measured in docs/planner.md).
+            spare holds on the true mesh more often. At 0.6 complete clouds of the validation
+            objects held 95.0 / 95.0 % against 91.5 / 92.7 % (seeds 0 / 1) for 1.4–1.7× the
+            candidates per grasp and up to 1.8× the time (docs/planner.md, "Tried and not kept").
         partial_verify_tolerance: ``verify_tolerance`` for a completed single view. Default 0.4
             (2 cm, 6°; the object's rotation is the binding limit): the hidden side is the
             network's guess, and of the grasps that held on it at the protocol's limits those
