@@ -442,7 +442,6 @@ class ObjectGeometry:
             g.voxel_pitch = self.voxel_pitch
         return g
 
-
     def scaled(self, factor: float) -> "ObjectGeometry":
         """The same geometry ``factor`` times as large about the frame's origin (the convex
         pieces a decomposition of the scaled mesh would give, as coacd works on a normalised mesh)."""
