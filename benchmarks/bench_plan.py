@@ -67,7 +67,7 @@ def random_rigid(rng):
 def flying_pixels(view, camera, share: float, rng) -> np.ndarray:
     """Mixed pixels at the view's outline: ``share`` of the background pixels beside a seen one
     return a depth between that one's and 10 cm behind it (cloud frame, as ``view.points``)."""
-    f = 0.5 * camera.height / np.tan(np.radians(camera.fovy_deg) / 2)
+    f = camera.focal_px
     cam = view.points + view.centroid  # the camera frame
     u = np.floor(f * cam[:, 0] / cam[:, 2] + camera.width / 2).astype(int)
     v = np.floor(f * cam[:, 1] / cam[:, 2] + camera.height / 2).astype(int)
@@ -82,8 +82,7 @@ def flying_pixels(view, camera, share: float, rng) -> np.ndarray:
     _, first = np.unique(r * camera.width + c, return_index=True)
     pick = rng.permutation(first)[: round(share * len(first))]
     z = z_edge[pick] + rng.uniform(0.0, 0.10, len(pick))
-    ray = np.stack([(c[pick] + 0.5 - camera.width / 2) / f, (r[pick] + 0.5 - camera.height / 2) / f, np.ones(len(pick))], axis=1)
-    return ray * z[:, None] - view.centroid
+    return camera.pixel_rays()[r[pick] * camera.width + c[pick]] * z[:, None] - view.centroid
 
 
 def main() -> int:

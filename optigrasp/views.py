@@ -49,6 +49,18 @@ class CameraConfig:
         if self.depth_noise_m < 0:
             raise InvalidConfig("depth_noise_m must be >= 0")
 
+    @property
+    def focal_px(self) -> float:
+        """The focal length in pixels (square pixels, principal point at the image centre)."""
+        return 0.5 * self.height / np.tan(np.radians(self.fovy_deg) / 2)
+
+    def pixel_rays(self) -> np.ndarray:
+        """(height × width, 3) ray through each pixel's centre, row by row, in the camera frame
+        (x right, y down, z forward), scaled to z = 1: a depth d there is the point d × ray."""
+        f = self.focal_px
+        u, v = np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5)
+        return np.stack([(u - self.width / 2) / f, (v - self.height / 2) / f, np.ones_like(u)], axis=-1).reshape(-1, 3)
+
 
 @dataclasses.dataclass(frozen=True)
 class PartialView:
@@ -111,9 +123,7 @@ def partial_view(mesh, seed: int, config: CameraConfig | None = None) -> Partial
     position = centre + rng.uniform(*config.distance_m) * direction
     T_cam = _look_at(position, centre, roll=rng.uniform(-np.pi, np.pi))
 
-    f = 0.5 * config.height / np.tan(np.radians(config.fovy_deg) / 2)
-    u, v = np.meshgrid(np.arange(config.width) + 0.5, np.arange(config.height) + 0.5)
-    rays_cam = np.stack([(u - config.width / 2) / f, (v - config.height / 2) / f, np.ones_like(u)], axis=-1).reshape(-1, 3)
+    rays_cam = config.pixel_rays()
     rays_unit = rays_cam / np.linalg.norm(rays_cam, axis=1, keepdims=True)
     rays_world = rays_unit @ T_cam[:3, :3].T
     n = len(rays_world)
