@@ -620,7 +620,6 @@ class PlanningCloud:
     guessed: np.ndarray  # a completed view as the completion gave it; else ``points``
     planned_on: np.ndarray  # the points the prior samples on (a completion carved and widened)
     geometry: object  # the ObjectGeometry refined and verified on
-    completion_model: object | None  # the learned completion network, if it was used
     seconds: dict  # per stage: input, view, completion, geometry
 
 
@@ -667,7 +666,7 @@ def planning_cloud(cloud, *, view: str = "auto", completion: str = "learned", se
     say(f"view: {decided} ({100 * score:.0f} % visible from the camera's side)")
 
     t0 = time.perf_counter()
-    guessed, completion_model = points, None  # guessed: the completion as the network or the method gave it
+    guessed = points  # the completion as the network or the method gave it
     if completed:
         from optigrasp.prior.completion import complete_view, load_completion
 
@@ -689,7 +688,7 @@ def planning_cloud(cloud, *, view: str = "auto", completion: str = "learned", se
     geometry = ObjectGeometry.from_cloud(solid, config=config.cloud_geometry_config())
     lap("geometry", t0)
     say(f"geometry: {len(geometry.pieces)} convex pieces")
-    return PlanningCloud(points, n_stray, view_info, guessed, planned_on, geometry, completion_model, seconds)
+    return PlanningCloud(points, n_stray, view_info, guessed, planned_on, geometry, seconds)
 
 
 def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto", completion: str = "learned", prior: str = "cvae",
@@ -744,7 +743,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     for stage, took in made.seconds.items():
         seconds[stage] = seconds.get(stage, 0.0) + took
     points, guessed, planned_on, geometry = made.points, made.guessed, made.planned_on, made.geometry
-    view_info, completed, completion_model, n_stray = made.view, made.view["completed"], made.completion_model, made.stray_points_dropped
+    view_info, completed, n_stray = made.view, made.view["completed"], made.stray_points_dropped
 
     t0 = time.perf_counter()
     n_candidates = config.candidates * int(num_grasps)
@@ -794,13 +793,14 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         judge = Judge(hand, geometry, config.verification_judge_config(partial=completed))
         if completed:  # other guesses at the hidden side a verified grasp must also hold on
             from optigrasp.geometry import ObjectGeometry
-            from optigrasp.prior.completion import complete_view
+            from optigrasp.prior.completion import complete_view, load_completion
 
             t0 = time.perf_counter()
             others = [_carved_and_widened(guessed, points, config, depth_scale=f) for f in config.partial_verify_depth_scales]
             for roll in config.partial_verify_rolls_deg if completion == "learned" else ():
                 R = rotvec_to_matrix(np.array([0.0, 0.0, np.radians(roll)]))  # about the viewing axis, z
-                others.append(_carved_and_widened(complete_view(points @ R.T, completion, seed=seed, model=completion_model) @ R, points, config))
+                network = load_completion(config.completion_checkpoint)  # loaded once per process
+                others.append(_carved_and_widened(complete_view(points @ R.T, completion, seed=seed, model=network) @ R, points, config))
             also = [Judge(hand, ObjectGeometry.from_cloud(o, config=config.cloud_geometry_config()), config.verification_judge_config(partial=True, other=True)) for o in others]
             lap("geometry", t0)
     stages = _Stages(hand, nlp, judge, "learned" if refine == "learned" else "unrefined", workers, config.min_clearance_m, also,
