@@ -175,6 +175,8 @@ class ObjectGeometry:
         spacing: typical distance between neighbouring surface samples, m.
         conservative: for cloud geometry: a point inside any piece reads inside (negative).
         timings: seconds spent in each construction step.
+        support: a :class:`optigrasp.support.SupportPlane` the hand must stay above (the table
+            the object stands on), or ``None``; see :meth:`with_support`.
     """
 
     def __init__(self, name, mesh, pieces, surface_points, surface_normals, conservative=False, timings=None, spacing=None):
@@ -187,6 +189,7 @@ class ObjectGeometry:
             arr.setflags(write=False)
         self.conservative = conservative
         self.timings = dict(timings or {})
+        self.support = None
         # sliding-midpoint splits, node boxes not shrunk to their points: the same neighbours,
         # found 2–3× faster for the refinement's queries (hand points a few cm off the surface)
         self._tree = cKDTree(self.surface_points, balanced_tree=False, compact_nodes=False)
@@ -440,6 +443,20 @@ class ObjectGeometry:
         g = ObjectGeometry(self.name, mesh, pieces, self.surface_points @ R.T + t, self.surface_normals @ R.T, self.conservative, self.timings, self.spacing)
         if hasattr(self, "voxel_pitch"):
             g.voxel_pitch = self.voxel_pitch
+        g.support = self.support.transformed(T) if self.support is not None else None
+        return g
+
+    def with_support(self, plane) -> "ObjectGeometry":
+        """This geometry standing on ``plane`` (a :class:`optigrasp.support.SupportPlane`, or
+        ``None`` for none): the refinement keeps the hand above it. The pieces and samples are
+        shared, not copied."""
+        from optigrasp.support import SupportPlane
+
+        if plane is not None and not isinstance(plane, SupportPlane):
+            raise InvalidConfig(f"a support plane is a SupportPlane (SupportPlane.from_coefficients((a, b, c, d))); got {type(plane).__name__}")
+        g = object.__new__(ObjectGeometry)
+        g.__dict__.update(self.__dict__)
+        g.support = plane
         return g
 
     def scaled(self, factor: float) -> "ObjectGeometry":
@@ -456,6 +473,7 @@ class ObjectGeometry:
         g = ObjectGeometry(self.name, mesh, pieces, self.surface_points * f, self.surface_normals, self.conservative, self.timings, self.spacing * f)
         if hasattr(self, "voxel_pitch"):
             g.voxel_pitch = self.voxel_pitch * f
+        g.support = self.support.scaled(f) if self.support is not None else None
         return g
 
 

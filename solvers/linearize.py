@@ -8,12 +8,14 @@ At the current wrist pose and joints:
 - every collision geom gets the separating planes of its nearest object pieces (coal signed
   distance, witness point and normal): the plane through the piece's witness point with the
   normal pointing from the piece to the geom, which all of the geom must stay above;
+- with a support plane (``ObjectGeometry.support``, the table under the object) every geom near
+  it gets that plane too, with its witness point and key points;
 - the closest pairs of non-adjacent links get their witness points, fixed in each link;
 - per finger, the pad point (a contact candidate on the fingertip link or its parent) nearest
   the object gets the touch weight.
 
-``exact_check`` recomputes penetration, self penetration and contact energy with exact
-distances, independently of the linear model.
+``exact_check`` recomputes penetration (into the object or below the support plane), self
+penetration and contact energy with exact distances, independently of the linear model.
 """
 
 from __future__ import annotations
@@ -133,6 +135,7 @@ class Linearizer:
         # per finger with contact candidates: the indices of those that may be its touch point
         self.pad_points = [idx for idx in problem.finger_points if len(idx)]
         self.center = obj.mass_properties().center_of_mass if obj.mesh is not None else obj.surface_points.mean(0)
+        self.support = getattr(obj, "support", None)  # a SupportPlane the hand stays above, or None
         # every geom's bounding box in its own frame (key points grown by the radius: the
         # shape lies within), as centre and half extents
         lo = np.array([g.key_points.min(axis=0) - g.radius for g in hand.geoms]).reshape(-1, 3)
@@ -206,6 +209,26 @@ class Linearizer:
             rows.sort(key=lambda r: r[0])
             out.append(rows)
         return out
+
+    def _support_distances(self, poses, cutoff, geoms=None):
+        """(geom index, signed distance, witness on the geom, witness on the plane) of the geoms
+        (``geoms``: indices into ``poses``; all) closer than ``cutoff`` to the support plane;
+        empty without one. A geom whose centre stands higher than its reach is not asked."""
+        sup = self.support
+        if sup is None:
+            return []
+        idx = np.arange(len(poses)) if geoms is None else np.asarray(geoms, dtype=int)
+        height = poses[idx, :3, 3] @ sup.normal - sup.offset - self.reach[idx]
+        rows = []
+        for gi in idx[height <= cutoff].tolist():
+            d, p1, p2 = sup.geom_distance(self.hand.geoms[gi], poses[gi])
+            if d < cutoff:
+                rows.append((gi, d, p1, p2))
+        return rows
+
+    def _support_min(self, poses, cutoff, geoms=None) -> float:
+        """Smallest signed distance of the geoms to the support plane, or inf beyond ``cutoff``."""
+        return min((r[1] for r in self._support_distances(poses, cutoff, geoms)), default=np.inf)
 
     def _self_distances(self, poses, cutoff, witness: bool = True, keep: int | None = None):
         """Pairs of ``self.pairs`` closer than ``cutoff``: sorted (d, geom a, geom b, witness on a,
@@ -282,6 +305,20 @@ class Linearizer:
             normal.append(np.repeat(nrm, K + 1, axis=0))
             offset.append(of.ravel())
             body.append(np.full(v.size, geom.body))
+        # the support plane's rows, as a piece's: the geom's witness point and its key points
+        # above the plane (its normal and offset are fixed, exact at any pose)
+        for gi, d, p1, _ in self._support_distances(poses, cfg.activation_m):
+            geom = hand.geoms[gi]
+            Tb = body_T[geom.body]
+            R, o = Tb[:3, :3], Tb[:3, 3]
+            keys = pr.key_points[gi]
+            nrm = self.support.normal
+            v = np.concatenate([[d], (keys @ R.T + o) @ nrm - self.support.offset - float(pr.key_radius[gi])])
+            value.append(v)
+            point.append(np.concatenate([(R.T @ (p1 - o))[None], keys]))
+            normal.append(np.tile(nrm, (len(v), 1)))
+            offset.append(np.concatenate([[self.support.offset], np.full(len(keys), self.support.offset + float(pr.key_radius[gi]))]))
+            body.append(np.full(len(v), geom.body))
         pen_point = np.zeros((C, 3))
         pen_normal, pen_offset = np.zeros((C, 3)), np.full(C, -1.0)  # an unused slot: 0 ≥ −1 always holds
         if value:
@@ -348,7 +385,8 @@ class Linearizer:
         """Exact penetration, self penetration and contact energy at a grasp."""
         cfg = self.config
         _, poses, _, query = self._at(wrist_pos, wrist_quat, joints)
-        pen = max(0.0, -self._min_distance(poses, cutoff=0.0))
+        # below the support plane counts as in the object
+        pen = max(0.0, -self._min_distance(poses, cutoff=0.0), -self._support_min(poses, cutoff=0.0))
         selfp = self._self_penetration(poses)
         d = query.distance
         pads = np.array([d[idx].min() for idx in self.pad_points])
@@ -369,10 +407,13 @@ class Linearizer:
         rows = self._self_distances(poses, cutoff=0.0, witness=False)  # sorted: the first is the deepest
         return max(0.0, -rows[0][0]) if rows else 0.0
 
-    def min_distance(self, wrist_pos, wrist_quat, joints, cutoff: float = 0.05) -> float:
+    def min_distance(self, wrist_pos, wrist_quat, joints, cutoff: float = 0.05, support: bool = True) -> float:
         """Smallest signed distance of any hand geom to the object (m; negative: penetration),
-        or inf when every geom is farther than ``cutoff``."""
-        return self._min_distance(self._at(wrist_pos, wrist_quat, joints, query=False)[1], cutoff)
+        or inf when every geom is farther than ``cutoff``; with ``support`` (and a support plane)
+        to the plane as well."""
+        poses = self._at(wrist_pos, wrist_quat, joints, query=False)[1]
+        d = self._min_distance(poses, cutoff)
+        return min(d, self._support_min(poses, cutoff)) if support else d
 
     def _min_distance(self, poses, cutoff: float, geoms=None) -> float:
         """:meth:`min_distance` of the geoms at ``poses`` (all of them), or of the geoms indexed

@@ -4,7 +4,8 @@ For each grasp: linearize at the current grasp, solve with IPOPT (warm-started f
 solve's multipliers, within a trust region), repeat until the step is below ``step_tolerance``
 or ``max_outer`` linearizations (up to ``max_outer_recovery`` while the exact check finds the
 hand in the object or in itself); then check the result with exact distances, not the linear
-model, and compute a pregrasp that is itself free of the object and the squeeze posture. A last
+model, and compute a pregrasp that is itself free of the object (and of the support plane, when
+the object has one) and the squeeze posture. A last
 iterate that still penetrates (the object, or itself) is replaced by the latest earlier iterate
 — or the prior grasp itself — that passes the exact check, if there is one: the refinement never
 returns a penetrating grasp when it has seen a free one. A grasp that has seen none (a prior so
@@ -15,7 +16,8 @@ Status of a refined grasp:
 ``ok`` — IPOPT converged (or reached its acceptable level) and the exact penetration is within
 ``epsilon_m`` (the self penetration within ``self_epsilon_m``); ``penetration`` — the exact
 check found the hand deeper than ``epsilon_m`` in the object or than ``self_epsilon_m`` in
-itself;
+itself, or (when the object has a support plane, ``ObjectGeometry.with_support``) the grasp or
+its squeeze deeper than ``epsilon_m`` below the plane;
 ``solver_failed`` — IPOPT's last solve failed (its return status is kept in ``ipopt_status``)
 and the exact check did not pass; ``no_contact`` — solved and free, but no finger reaches the object
 when the fingers close (the squeeze's contact search): the hand holds nothing, whatever its
@@ -50,6 +52,10 @@ STATUSES = ("ok", "penetration", "solver_failed", "no_contact")
 MIN_TOUCHING_FINGERS = 1  # with no finger reaching the object the hand holds nothing
 IPOPT_OK = ("Solve_Succeeded", "Solved_To_Acceptable_Level", "Search_Direction_Becomes_Too_Small")
 _SQUEEZE_ANGLE_TOL = 0.5e-3  # rad: the squeeze search stops on a bracket this narrow
+# with a support plane: pregrasp candidates lifted off it by these heights after the unlifted
+# ones, and the way checked at this many postures (the judge's 10 interpolation steps)
+SUPPORT_LIFTS_M = (0.01, 0.02, 0.04)
+SUPPORT_PATH_CHECKS = 9
 _EFFORT = ("outer_iterations", "inner_iterations", "solver_seconds", "function_seconds")  # summed over a grasp's solves
 
 
@@ -159,6 +165,8 @@ class Refiner:
             better = again["status"] == "ok" and (best["status"] != "ok" or _balances_better(again, best))
             best = _with_effort(again if better else best, best, again)
         best = self._synchronize(best)
+        if best["status"] == "ok" and self._below_support(best["wrist_pos"], best["wrist_quat"], best["joints"], best["squeeze_joints"]):
+            best["status"] = "penetration"  # the synchronized posture's way to the squeeze dips below the table
         best["pregrasp"], best["pregrasp_penetration"] = self.pregrasp(best["wrist_pos"], best["wrist_quat"], best["joints"])
         best["seconds"] = time.perf_counter() - t_start
         return best
@@ -292,12 +300,24 @@ class Refiner:
         squeeze, forces, contact, touching = self._squeeze(t, q, th)
         if status == "ok" and touching < MIN_TOUCHING_FINGERS:
             status = "no_contact"
+        if status == "ok" and self._below_support(t, q, th, squeeze):
+            status = "penetration"
         return {
             **solved, "wrist_pos": t, "wrist_quat": q, "joints": th,
             "squeeze_joints": squeeze, "contact_joints": contact, "balanced": forces is not None,
             "grip_residual": forces.relative_residual if forces is not None else np.nan,
             "status": status, "before": before, "after": after,
         }
+
+    def _below_support(self, t, q, joints, squeeze) -> bool:
+        """Whether the fingers closing from ``joints`` to ``squeeze`` (the joint targets
+        interpolated as the judge plays them) reach more than ``epsilon_m`` below the support
+        plane; False without one."""
+        lin = self.linearizer
+        if lin.support is None:
+            return False
+        return min(lin._support_min(self.hand.geom_poses(t, q, (1 - a) * joints + a * squeeze), 0.0)
+                   for a in np.linspace(0.0, 1.0, SUPPORT_PATH_CHECKS + 2)[1:]) < -self.config.epsilon_m
 
     def _synchronize(self, best: dict) -> dict:
         """``best`` with its joints stopped short of contact (``config.squeeze_sync_ratio``), when
@@ -482,20 +502,28 @@ class Refiner:
         self penetration beyond the grasp's), compared in that order.
 
         Candidates (``config.pregrasp_tries``) open the closing joints toward the open posture
-        and back the wrist off along −palm normal, by increasing amounts. The way is checked at
+        and back the wrist off along −palm normal, by increasing amounts (with a support plane,
+        then the same lifted off it by each of :data:`SUPPORT_LIFTS_M`). The way is checked at
         ``config.pregrasp_path_checks`` configurations evenly between the candidate and the
         grasp, interpolated as the judge moves the hand (wrist linearly and by slerp, joints
         linearly).
         """
         hand, lin, cfg = self.hand, self.linearizer, self.config
         n = hand.palm_normal_world(t, q, th)
-        alphas = np.linspace(0.0, 1.0, cfg.pregrasp_path_checks + 2)[1:-1]  # the candidate and the grasp left out
+        checks = cfg.pregrasp_path_checks
+        tries = [(opening, backoff, 0.0) for opening, backoff in cfg.pregrasp_tries]
+        if lin.support is not None:
+            # beside a table, fingers opened near it sweep below it: the same tries lifted off
+            # it follow, and the way is checked at every one of the judge's interpolation steps
+            tries += [(opening, backoff, lift) for lift in SUPPORT_LIFTS_M for opening, backoff in cfg.pregrasp_tries]
+            checks = max(checks, SUPPORT_PATH_CHECKS)
+        alphas = np.linspace(0.0, 1.0, checks + 2)[1:-1]  # the candidate and the grasp left out
         # opening a finger that sits at the self-collision limit can take it past: a candidate is
         # held to the grasp's own self penetration, not to zero
         allowed = max(cfg.self_epsilon_m, lin.self_penetration(t, q, th))
         best, best_key = None, None
-        for opening, backoff in cfg.pregrasp_tries:
-            cand = (t - backoff * n, q.copy(), hand.pregrasp_joints(th, opening))
+        for opening, backoff, lift in tries:
+            cand = (t - backoff * n + (lift * lin.support.normal if lift else 0.0), q.copy(), hand.pregrasp_joints(th, opening))
             # penetration depths only: distances beyond 0 need not be searched (cutoff 0)
             pen = max(0.0, -lin.min_distance(*cand, cutoff=0.0))
             way = np.inf if pen > 0 else 0.0  # the way's penetration, once the candidate is free
