@@ -355,7 +355,7 @@ def _cmd_plan(args) -> int:
     say = None if args.json else (lambda line: print(f"optigrasp plan: {line}", file=sys.stderr, flush=True))
     grasps = plan_grasp(args.input, hand=args.hand, num_grasps=args.num, view=view, completion=args.completion, prior=args.prior,
                         refine=args.refine, verify=None if args.no_verify else "mujoco", seed=args.seed,
-                        time_budget_s=args.time_budget, workers=args.workers, progress=say)
+                        time_budget_s=args.time_budget, workers=args.workers, progress=say, support_plane=args.support_plane)
     src = pathlib.Path(args.input)
     path = grasps.save(args.out or src.with_name(f"{src.stem}.grasps.npz"))
     if args.render and len(grasps):  # on what they were planned on: strays dropped, a single view completed
@@ -363,13 +363,13 @@ def _cmd_plan(args) -> int:
         from optigrasp.hands import load_hand
         from optigrasp.planner import planning_cloud
 
-        obj = planning_cloud(args.input, view=view, completion=args.completion, seed=args.seed).geometry
+        obj = planning_cloud(args.input, view=view, completion=args.completion, seed=args.seed, support_plane=args.support_plane).geometry
         save_png(render_grid(load_hand(args.hand), obj, grasps, 4, 2, 800, 600), args.render)
     meta = grasps.meta
     if args.json:
         print(json.dumps({"output": str(path), "status": grasps.status.tolist(), "score": grasps.score.tolist(),
                           "seconds": meta["seconds"], "view": meta["view"], "stray_points_dropped": meta["stray_points_dropped"],
-                          "render": args.render}))
+                          "support_plane": meta["support_plane"], "render": args.render}))
         return 0
     print(f"{len(grasps)} grasps of {meta['hand']} ({meta['view']['decided']} view, prior {meta['prior']}, refine {meta['refine']}, "
           f"verify {meta['verify']}) in {meta['seconds']['total']:.2f} s")
@@ -548,6 +548,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--time-budget", type=_positive_float, help="seconds after which no new candidates are started")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=_positive_int, default=1)
+    p.add_argument("--support-plane", type=_plane, metavar="A,B,C,D",
+                   help="the table under the object, a x + b y + c z + d = 0 in the cloud's frame, (a, b, c) toward the object: "
+                        "the hand stays above it")
     p.add_argument("--render", metavar="PNG", help="also write a picture of the best grasps on what they were planned on "
                    "(the cloud without its stray points; a single view completed)")
     p.add_argument("--json", action="store_true", help="print one JSON line (no progress)")
@@ -610,6 +613,16 @@ def _positive(kind):
 
 
 _positive_int, _positive_float = _positive(int), _positive(float)
+
+
+def _plane(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not four numbers A,B,C,D") from None
+    if len(values) != 4:
+        raise argparse.ArgumentTypeError(f"{text!r} is not four numbers A,B,C,D (a x + b y + c z + d = 0)")
+    return values
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -31,6 +31,16 @@ The stages, each timed (``grasps.meta["seconds"]``):
 
 Stages 1–4 are :func:`planning_cloud`: what the grasps are planned on.
 
+**A support plane** (``support_plane=(a, b, c, d)``, the table ``a x + b y + c z + d = 0`` under
+the object in the cloud's frame, (a, b, c) toward the object; :class:`~optigrasp.support.SupportPlane`):
+the hand may not reach below it. Completed and widened points below it are dropped (the hidden
+side of an object does not go through its table); candidates whose hand reaches more than
+``support_reject_depth_m`` below it are not refined; the NLP keeps every collision geom above it
+(``ObjectGeometry.with_support``), the pregrasp's way is searched and checked against it; and a
+refined grasp whose motion as the judge plays it (pregrasp, the way, grasp, squeeze) still
+reaches more than the NLP's ``epsilon_m`` below it is not replayed (status ``below_support``).
+Verification itself runs without the table (the fc protocol has none).
+
 Candidates are refined one at a time, in order, and each one the refinement calls ok is
 replayed, until ``num_grasps`` distinct grasps are verified, the candidates run out (after
 ``extra_rounds`` more draws from the prior), or ``time_budget_s`` has passed (the candidates under
@@ -48,7 +58,7 @@ posture comes within ``min_clearance_m`` of the cloud's geometry, and opening it
 ``reopen_rad`` does not clear it), or the refinement's status
 (``penetration``, ``no_contact``, ``solver_failed``: such grasps are not replayed, as they rank
 below every ok one; ``ok`` when not verified; ``learned`` after the learned steps alone,
-``unrefined`` with no refinement).
+``unrefined`` with no refinement; ``below_support``: see the support plane above).
 """
 
 from __future__ import annotations
@@ -293,6 +303,9 @@ class PlanConfig:
             sparsest, at a grazing outline (0.05 % of the views' points): clean single views held
             78.5 / 84.6 / 78.1 % at seeds 0 / 1 / 2 with it against 80.4 / 86.5 / 77.7 % without
             (docs/planner.md).
+        support_reject_depth_m: with a support plane, a candidate from the prior whose hand
+            reaches deeper than this below the plane is dropped before refinement (None: every
+            candidate is refined). SUPPORT_FIGURES
     """
 
     candidates: int = 4
@@ -328,20 +341,28 @@ class PlanConfig:
     refine_checkpoint: str | None = None
     prior_checkpoint: str | None = None
     stray_spacing_factor: float = 5.0
+    support_reject_depth_m: float | None = 0.03
+    support_oversample: int = 4
+    support_extra_rounds: int = 5
 
     def __post_init__(self):
         if not (self.stray_spacing_factor == 0 or 2 <= self.stray_spacing_factor <= 100):
             raise InvalidConfig(f"stray_spacing_factor must be 0 (keep every point) or in [2, 100]; got {self.stray_spacing_factor!r}")
         for name in ("candidates", "sampling_attempts"):
             check_count(name, getattr(self, name))
-        if not (isinstance(self.extra_rounds, int) and 0 <= self.extra_rounds <= 10):
-            raise InvalidConfig(f"extra_rounds must be an integer in [0, 10]; got {self.extra_rounds!r}")
+        for name in ("extra_rounds", "support_extra_rounds"):
+            if not (isinstance(getattr(self, name), int) and 0 <= getattr(self, name) <= 10):
+                raise InvalidConfig(f"{name} must be an integer in [0, 10]; got {getattr(self, name)!r}")
         if not (self.duplicate_m >= 0 and self.duplicate_deg >= 0):
             raise InvalidConfig("duplicate_m and duplicate_deg must be >= 0")
         if not self.partial_clearance_m >= 0:
             raise InvalidConfig("partial_clearance_m must be >= 0")
         if not 0 <= self.min_clearance_m <= 0.01:
             raise InvalidConfig(f"min_clearance_m must be in [0, 0.01] m; got {self.min_clearance_m}")
+        if not (isinstance(self.support_oversample, int) and 1 <= self.support_oversample <= 64):
+            raise InvalidConfig(f"support_oversample must be an integer in 1..64; got {self.support_oversample!r}")
+        if self.support_reject_depth_m is not None and not 0 <= self.support_reject_depth_m <= 1:
+            raise InvalidConfig(f"support_reject_depth_m must be in [0, 1] m or None; got {self.support_reject_depth_m!r}")
         if not 0 <= self.surface_offset_m <= 0.005:
             raise InvalidConfig(f"surface_offset_m must be in [0, 0.005] m; got {self.surface_offset_m}")
         if not (isinstance(self.orientation_dilations, int) and 1 <= self.orientation_dilations <= 4):
@@ -421,6 +442,38 @@ class PlanConfig:
         share = self.partial_other_tolerance if other else self.partial_verify_tolerance if partial else self.verify_tolerance
         limits = {"max_translation_m": share * base.max_translation_m, "max_rotation_deg": share * base.max_rotation_deg}
         return dataclasses.replace(self.settled_judge_config(base), **{**limits, **dict(self.verify_fields)})
+
+
+# a cloud said to stand on its support plane may dip below it by sensor noise, not by more than
+# this share of its points deeper than SUPPORT_BELOW_M (a wrong sign of the normal puts about
+# half of them there)
+SUPPORT_BELOW_M = 0.005
+SUPPORT_BELOW_SHARE = 0.1
+SUPPORT_LIFT_CLEARANCE_M = 0.002  # a candidate reaching below the table starts this far above it
+
+
+def support_plane_of(plane):
+    """A :class:`~optigrasp.support.SupportPlane` from ``plane`` (one, ``(a, b, c, d)``, or None)."""
+    if plane is None:
+        return None
+    from optigrasp.support import SupportPlane
+
+    return plane if isinstance(plane, SupportPlane) else SupportPlane.from_coefficients(plane)
+
+
+def _check_above(points: np.ndarray, support) -> None:
+    below = support.signed_distance(points) < -SUPPORT_BELOW_M
+    if below.mean() > SUPPORT_BELOW_SHARE:
+        raise InvalidConfig(f"{100 * below.mean():.0f} % of the cloud's points lie more than {1000 * SUPPORT_BELOW_M:g} mm below the "
+                            f"support plane {np.round(support.coefficients, 4).tolist()}: its normal (a, b, c) must point from the "
+                            "table toward the object, in the cloud's frame")
+
+
+def above_support(points: np.ndarray, support) -> np.ndarray:
+    """The points on the free side of ``support`` (a SupportPlane), or all of them when fewer
+    than 3 are there (the cloud's own check then speaks)."""
+    keep = support.signed_distance(points) >= 0
+    return points[keep] if keep.sum() >= 3 else points
 
 
 def _choice(name: str, value, choices) -> None:
@@ -531,8 +584,9 @@ class _Stages:
     """
 
     def __init__(self, hand, nlp, judge, label: str, workers: int, min_clearance_m: float = 0.0, also=(), reopen_rad: float = 0.0,
-                 reopen_clearance_m: float = 0.0):
+                 reopen_clearance_m: float = 0.0, support=None, support_epsilon_m: float = 0.001):
         self.hand, self.nlp, self.judge, self.label, self.workers = hand, nlp, judge, label, int(workers)
+        self.support, self.support_epsilon_m = support, float(support_epsilon_m)
         self.also = list(also)  # Judges on other geometries a verified grasp must also hold on
         self.min_clearance_m = float(min_clearance_m)
         self.reopen_rad, self.reopen_clearance_m = float(reopen_rad), float(reopen_clearance_m)
@@ -547,7 +601,7 @@ class _Stages:
             grasp, status, grip, its = result.grasps, str(result.status[0]), float(result.grip_residual[0]), int(result.inner_iterations[0])
             if status == "ok" and self.min_clearance_m > 0:
                 t, q, th = grasp.wrist_pos[0], grasp.wrist_quat[0], grasp.joints[0]
-                if self.nlp.linearizer.min_distance(t, q, th, cutoff=self.min_clearance_m) < self.min_clearance_m:
+                if self.nlp.linearizer.min_distance(t, q, th, cutoff=self.min_clearance_m, support=False) < self.min_clearance_m:
                     opened = (self.nlp.open_to_clearance(t, q, th, self.min_clearance_m, self.reopen_clearance_m, self.reopen_rad)
                               if self.reopen_rad > 0 else None)
                     if opened is None:
@@ -556,6 +610,9 @@ class _Stages:
                         grasp = dataclasses.replace(grasp, joints=opened[None])
         else:
             status, grip, its = self.label, float("nan"), None
+        if self.support is not None and status in ("ok", "learned", "unrefined"):
+            if self.support.motion_clearance(self.hand, grasp)[0] < -self.support_epsilon_m:
+                status = "below_support"
         t1 = time.perf_counter()
         passed, shown = False, status
         # only grasps the refinement calls ok are replayed: the others (penetrating, in touch with
@@ -624,12 +681,13 @@ class PlanningCloud:
 
 
 def planning_cloud(cloud, *, view: str = "auto", completion: str = "learned", seed: int = 0, config: PlanConfig | None = None,
-                   progress=None) -> PlanningCloud:
+                   progress=None, support_plane=None) -> PlanningCloud:
     """The input, view, completion and geometry stages of :func:`plan_grasp` (its arguments of
     the same names): what the grasps are planned on, e.g. to draw them on it."""
     config = config or PlanConfig()
     _choice("view", view, VIEWS)
     _choice("completion", completion, COMPLETIONS)
+    support = support_plane_of(support_plane)
     say = progress or (lambda line: None)
     seconds: dict[str, float] = {}
 
@@ -651,6 +709,8 @@ def planning_cloud(cloud, *, view: str = "auto", completion: str = "learned", se
                 raise InvalidPointCloud(f"{e}, after {n_stray} stray points were dropped "
                                         "(PlanConfig(stray_spacing_factor=0) keeps every point)") from None
             say(f"input: {n_stray} stray points dropped")
+    if support is not None:
+        _check_above(points, support)
     lap("input", t0)
 
     t0 = time.perf_counter()
@@ -679,13 +739,15 @@ def planning_cloud(cloud, *, view: str = "auto", completion: str = "learned", se
     from optigrasp.geometry import ObjectGeometry
 
     planned_on = _carved_and_widened(guessed, points, config) if completed else points
+    if support is not None:  # the object does not reach through its table
+        guessed, planned_on = above_support(guessed, support), above_support(planned_on, support)
     solid = planned_on  # the points the geometry is built from
     if config.surface_offset_m > 0 and not completed:
         from optigrasp.geometry import cloud_normals
 
         solid_pts, solid_normals = cloud_normals(planned_on, config=config.cloud_geometry_config())
         solid = solid_pts + config.surface_offset_m * solid_normals
-    geometry = ObjectGeometry.from_cloud(solid, config=config.cloud_geometry_config())
+    geometry = ObjectGeometry.from_cloud(solid, config=config.cloud_geometry_config()).with_support(support)
     lap("geometry", t0)
     say(f"geometry: {len(geometry.pieces)} convex pieces")
     return PlanningCloud(points, n_stray, view_info, guessed, planned_on, geometry, seconds)
@@ -693,7 +755,7 @@ def planning_cloud(cloud, *, view: str = "auto", completion: str = "learned", se
 
 def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto", completion: str = "learned", prior: str = "cvae",
                refine: str = "nlp", verify: str | None = "mujoco", seed: int = 0, time_budget_s: float | None = None, workers: int = 1,
-               config: PlanConfig | None = None, progress=None):
+               config: PlanConfig | None = None, progress=None, support_plane=None):
     """Grasps of ``hand`` for the object seen as ``cloud``, in the cloud's frame (a GraspSet).
 
     Args:
@@ -712,6 +774,10 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         workers: processes for refinement and verification.
         config: :class:`PlanConfig`.
         progress: a callable taking one line of text per stage (e.g. ``print`` to stderr), or None.
+        support_plane: the table under the object, ``(a, b, c, d)`` of ``a x + b y + c z + d = 0``
+            in the cloud's frame with (a, b, c) toward the object (or a
+            :class:`~optigrasp.support.SupportPlane`): the hand stays above it (the module
+            docstring); None: no table.
 
     Raises:
         InvalidPointCloud, UnknownHand, InvalidConfig, InvalidCheckpoint (no prior, or no learned
@@ -739,10 +805,11 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     t0 = time.perf_counter()
     hand = load_hand(hand) if isinstance(hand, str) else hand
     lap("input", t0)
-    made = planning_cloud(cloud, view=view, completion=completion, seed=seed, config=config, progress=say)
+    made = planning_cloud(cloud, view=view, completion=completion, seed=seed, config=config, progress=say, support_plane=support_plane)
     for stage, took in made.seconds.items():
         seconds[stage] = seconds.get(stage, 0.0) + took
     points, guessed, planned_on, geometry = made.points, made.guessed, made.planned_on, made.geometry
+    support = geometry.support
     view_info, completed, n_stray = made.view, made.view["completed"], made.stray_points_dropped
 
     t0 = time.perf_counter()
@@ -752,18 +819,32 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
 
         model = shipped_prior(hand) if config.prior_checkpoint is None else GraspPrior.load(hand, config.prior_checkpoint)
 
+    rejected = [0]  # candidates dropped for reaching below the support plane
+
     def draw(round_: int):
         # round 0 draws with the seed itself, later rounds with seeds derived from it
         round_seed = int(seed) if round_ == 0 else int(np.random.SeedSequence([int(seed), round_]).generate_state(1)[0])
-        if prior == "cvae":
-            return model.sample(planned_on, n_candidates, seed=round_seed)
-        from optigrasp.evaluation.datagen import sample_grasps
+        screen = support is not None and config.support_reject_depth_m is not None
+        if prior == "cvae":  # beside a table, more samples to keep those above it
+            drawn = model.sample(planned_on, n_candidates * (config.support_oversample if screen else 1), seed=round_seed)
+        else:
+            from optigrasp.evaluation.datagen import sample_grasps
 
-        return sample_grasps(hand, geometry, n_candidates, config.sampling_attempts * int(num_grasps), seed=round_seed)[0]
+            drawn = sample_grasps(hand, geometry, n_candidates, config.sampling_attempts * int(num_grasps), seed=round_seed)[0]
+        if screen and len(drawn):
+            clear = np.array([support.clearance(hand, drawn.wrist_pos[i], drawn.wrist_quat[i], drawn.joints[i]) for i in range(len(drawn))])
+            keep = np.flatnonzero(clear >= -config.support_reject_depth_m)[:n_candidates]  # in the order drawn
+            rejected[0] += len(drawn) - len(keep)
+            # the prior knows no table: a kept candidate that reaches below it starts lifted
+            # clear of it along the plane's normal (the NLP's proximity term then holds it there)
+            lift = np.maximum(0.0, SUPPORT_LIFT_CLEARANCE_M - clear[keep])[:, None] * support.normal
+            drawn = drawn.subset(keep)
+            drawn = dataclasses.replace(drawn, wrist_pos=drawn.wrist_pos + lift, pregrasp_wrist_pos=drawn.pregrasp_wrist_pos + lift)
+        return drawn
 
     candidates = draw(0)
     lap("prior", t0)
-    say(f"prior: {len(candidates)} candidates ({prior})")
+    say(f"prior: {len(candidates)} candidates ({prior})" + (f"; {rejected[0]} reaching below the support plane dropped" if rejected[0] else ""))
 
     from optigrasp.grasps import GraspSet
 
@@ -801,10 +882,12 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
                 R = rotvec_to_matrix(np.array([0.0, 0.0, np.radians(roll)]))  # about the viewing axis, z
                 network = load_completion(config.completion_checkpoint)  # loaded once per process
                 others.append(_carved_and_widened(complete_view(points @ R.T, completion, seed=seed, model=network) @ R, points, config))
+            if support is not None:
+                others = [above_support(o, support) for o in others]
             also = [Judge(hand, ObjectGeometry.from_cloud(o, config=config.cloud_geometry_config()), config.verification_judge_config(partial=True, other=True)) for o in others]
             lap("geometry", t0)
     stages = _Stages(hand, nlp, judge, "learned" if refine == "learned" else "unrefined", workers, config.min_clearance_m, also,
-                     config.reopen_rad, config.reopen_clearance_m)
+                     config.reopen_rad, config.reopen_clearance_m, support, nlp.config.epsilon_m if nlp is not None else 0.001)
     if refine.startswith("learned"):  # the learned steps run on all candidates at once (torch, batched)
         t0 = time.perf_counter()
         candidates = refiner.refine(geometry, candidates, steps=config.learned_steps)
@@ -820,7 +903,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         if time_budget_s is not None and state["started"] and time.perf_counter() - t_start > time_budget_s:
             return None
         while state["started"] >= len(state["candidates"]):
-            if verify != "mujoco" or state["rounds"] >= config.extra_rounds:
+            if verify != "mujoco" or state["rounds"] >= (config.extra_rounds if support is None else config.support_extra_rounds):
                 return None
             state["rounds"] += 1
             t0 = time.perf_counter()
@@ -892,6 +975,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         "candidates": int(len(candidates)), "prior_rounds": rounds + 1, "candidates_processed": int(done), "verified_distinct": int(verified),
         "ipopt_iterations_mean": float(np.mean(iterations)) if iterations else None,
         "cloud_points": int(len(points)), "stray_points_dropped": n_stray, "provenance": provenance(),
+        "support_plane": support.coefficients.tolist() if support is not None else None, "support_rejected": rejected[0],
     }
     say(f"returned {len(out)} grasps in {total:.2f} s")
     return dataclasses.replace(out, meta=meta)

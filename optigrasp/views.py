@@ -106,10 +106,17 @@ def _look_at(position: np.ndarray, target: np.ndarray, roll: float) -> np.ndarra
     return T
 
 
-def partial_view(mesh, seed: int, config: CameraConfig | None = None) -> PartialView:
-    """One depth view of ``mesh`` (a ``trimesh.Trimesh`` in the object frame) from a random camera."""
+def partial_view(mesh, seed: int, config: CameraConfig | None = None, direction=None) -> PartialView:
+    """One depth view of ``mesh`` (a ``trimesh.Trimesh`` in the object frame) from a random camera.
+
+    ``direction``: the unit vector (object frame) from the mesh's centre toward the camera, e.g.
+    one above a table; None: uniform over the sphere. The distance and the roll stay random."""
     config = config or CameraConfig()
     rng = np.random.default_rng(seed)
+    if direction is not None:
+        direction = np.asarray(direction, dtype=float).reshape(-1)
+        if direction.shape != (3,) or not np.isfinite(direction).all() or np.linalg.norm(direction) < 1e-9:
+            raise InvalidConfig(f"a view direction is a non-zero 3-vector; got {direction.tolist()}")
     spec = mujoco.MjSpec()
     spec.add_mesh(name="object", uservert=np.asarray(mesh.vertices, float).ravel(), userface=np.asarray(mesh.faces, int).ravel())
     spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname="object")
@@ -118,8 +125,9 @@ def partial_view(mesh, seed: int, config: CameraConfig | None = None) -> Partial
     mujoco.mj_forward(model, data)
 
     centre = np.asarray(mesh.bounds, dtype=float).mean(axis=0)
-    direction = rng.normal(size=3)
-    direction /= np.linalg.norm(direction)
+    drawn = rng.normal(size=3)  # drawn either way: a given direction leaves the other draws as they were
+    direction = drawn if direction is None else direction
+    direction = direction / np.linalg.norm(direction)
     position = centre + rng.uniform(*config.distance_m) * direction
     T_cam = _look_at(position, centre, roll=rng.uniform(-np.pi, np.pi))
 
