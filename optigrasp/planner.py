@@ -303,9 +303,18 @@ class PlanConfig:
             sparsest, at a grazing outline (0.05 % of the views' points): clean single views held
             78.5 / 84.6 / 78.1 % at seeds 0 / 1 / 2 with it against 80.4 / 86.5 / 77.7 % without
             (docs/planner.md).
-        support_reject_depth_m: with a support plane, a candidate from the prior whose hand
-            reaches deeper than this below the plane is dropped before refinement (None: every
-            candidate is refined). SUPPORT_FIGURES
+        support_reject_depth_m, support_oversample, support_extra_rounds: with a support plane
+            the CVAE draws ``support_oversample`` times the candidates; those whose hand reaches
+            deeper than ``support_reject_depth_m`` below the plane are dropped (None: none is),
+            the first ``candidates`` × ``num_grasps`` of the others kept, each lifted along the
+            plane's normal until it clears the plane by 2 mm; and up to ``support_extra_rounds``
+            more rounds are drawn instead of ``extra_rounds``. The CVAE knows no table: of its
+            samples on objects standing in a stable pose, a few per cent keep the hand above the
+            table on tall ones and none on flat ones (docs/planner.md, "On a table"). Defaults
+            3 cm, 4 and 5: on the 65 validation objects on tables, 5 rounds instead of 2 held
+            82.3 against 75.2 % of complete clouds' grasps and 66.5 against 57.7 % of single
+            views', for 1.4 times the time per grasp; without the lift, keeping only candidates
+            within 1 cm of the plane, 2 of 5 objects (every 16th) got no grasp at all.
     """
 
     candidates: int = 4
