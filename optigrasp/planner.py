@@ -34,8 +34,10 @@ Stages 1–4 are :func:`planning_cloud`: what the grasps are planned on.
 **A support plane** (``support_plane=(a, b, c, d)``, the table ``a x + b y + c z + d = 0`` under
 the object in the cloud's frame, (a, b, c) toward the object; :class:`~optigrasp.support.SupportPlane`):
 the hand may not reach below it. Completed and widened points below it are dropped (the hidden
-side of an object does not go through its table); candidates whose hand reaches more than
-``support_reject_depth_m`` below it are not refined; the NLP keeps every collision geom above it
+side of an object does not go through its table); of ``support_oversample`` times the candidates,
+those whose hand reaches more than ``support_reject_depth_m`` below it are not refined and the
+others start lifted clear of it, with up to ``support_extra_rounds`` more rounds drawn; the NLP
+keeps every collision geom above it
 (``ObjectGeometry.with_support``), the pregrasp's way is searched and checked against it; and a
 refined grasp whose motion as the judge plays it (pregrasp, the way, grasp, squeeze) still
 reaches more than the NLP's ``epsilon_m`` below it is not replayed (status ``below_support``).
