@@ -476,8 +476,8 @@ def _check_above(points: np.ndarray, support) -> None:
     below = support.signed_distance(points) < -SUPPORT_BELOW_M
     if below.mean() > SUPPORT_BELOW_SHARE:
         raise InvalidConfig(f"{100 * below.mean():.0f} % of the cloud's points lie more than {1000 * SUPPORT_BELOW_M:g} mm below the "
-                            f"support plane {np.round(support.coefficients, 4).tolist()}: its normal (a, b, c) must point from the "
-                            "table toward the object, in the cloud's frame")
+                            f"support plane {np.round(support.coefficients, 4).tolist()}: the plane lies too high, or its normal "
+                            "(a, b, c) points into the table (it must point from the table toward the object, in the cloud's frame)")
 
 
 def above_support(points: np.ndarray, support) -> np.ndarray:
