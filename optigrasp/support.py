@@ -70,11 +70,6 @@ class SupportPlane:
         """(a, b, c, d) with (a, b, c) the unit normal."""
         return np.append(self.normal, -self.offset)
 
-    @property
-    def shape(self) -> coal.Halfspace:
-        """The solid below the plane as a coal shape (in the plane's frame, at ``IDENTITY``)."""
-        return self._shape
-
     def signed_distance(self, points) -> np.ndarray:
         """(N,) height of each point above the plane (negative: below), m."""
         return np.atleast_2d(np.asarray(points, dtype=float)) @ self.normal - self.offset
@@ -83,7 +78,8 @@ class SupportPlane:
         """The plane moved rigidly by the 4×4 transform ``T`` (as the points it supports)."""
         T = np.asarray(T, dtype=float)
         n = T[:3, :3] @ self.normal
-        return SupportPlane(n / np.linalg.norm(n), self.offset + float(n @ T[:3, 3]) / np.linalg.norm(n))
+        n = n / np.linalg.norm(n)  # unit already, to rounding
+        return SupportPlane(n, self.offset + float(n @ T[:3, 3]))
 
     def scaled(self, factor: float) -> "SupportPlane":
         """The plane of the points scaled by ``factor`` about the origin."""

@@ -210,25 +210,24 @@ class Linearizer:
             out.append(rows)
         return out
 
-    def _support_distances(self, poses, cutoff, geoms=None):
+    def _support_distances(self, poses, cutoff):
         """(geom index, signed distance, witness on the geom, witness on the plane) of the geoms
-        (``geoms``: indices into ``poses``; all) closer than ``cutoff`` to the support plane;
-        empty without one. A geom whose centre stands higher than its reach is not asked."""
+        at ``poses`` closer than ``cutoff`` to the support plane; empty without one. A geom whose
+        centre stands higher than its reach is not asked."""
         sup = self.support
         if sup is None:
             return []
-        idx = np.arange(len(poses)) if geoms is None else np.asarray(geoms, dtype=int)
-        height = poses[idx, :3, 3] @ sup.normal - sup.offset - self.reach[idx]
+        height = poses[:, :3, 3] @ sup.normal - sup.offset - self.reach
         rows = []
-        for gi in idx[height <= cutoff].tolist():
+        for gi in np.flatnonzero(height <= cutoff).tolist():
             d, p1, p2 = sup.geom_distance(self.hand.geoms[gi], poses[gi])
             if d < cutoff:
                 rows.append((gi, d, p1, p2))
         return rows
 
-    def _support_min(self, poses, cutoff, geoms=None) -> float:
+    def _support_min(self, poses, cutoff) -> float:
         """Smallest signed distance of the geoms to the support plane, or inf beyond ``cutoff``."""
-        return min((r[1] for r in self._support_distances(poses, cutoff, geoms)), default=np.inf)
+        return min((r[1] for r in self._support_distances(poses, cutoff)), default=np.inf)
 
     def _self_distances(self, poses, cutoff, witness: bool = True, keep: int | None = None):
         """Pairs of ``self.pairs`` closer than ``cutoff``: sorted (d, geom a, geom b, witness on a,

@@ -165,8 +165,6 @@ class Refiner:
             better = again["status"] == "ok" and (best["status"] != "ok" or _balances_better(again, best))
             best = _with_effort(again if better else best, best, again)
         best = self._synchronize(best)
-        if best["status"] == "ok" and self._below_support(best["wrist_pos"], best["wrist_quat"], best["joints"], best["squeeze_joints"]):
-            best["status"] = "penetration"  # the synchronized posture's way to the squeeze dips below the table
         best["pregrasp"], best["pregrasp_penetration"] = self.pregrasp(best["wrist_pos"], best["wrist_quat"], best["joints"])
         best["seconds"] = time.perf_counter() - t_start
         return best
@@ -321,7 +319,8 @@ class Refiner:
 
     def _synchronize(self, best: dict) -> dict:
         """``best`` with its joints stopped short of contact (``config.squeeze_sync_ratio``), when
-        its squeeze is balanced and that posture is free of the object and of itself.
+        its squeeze is balanced and that posture is free of the object and of itself (and its way
+        to the squeeze of the support plane, when there is one).
 
         Every touching finger stops short of contact by a fixed share of its squeeze offset:
         along the judge's linear ramp all fingers then meet the object at the same moment and
@@ -333,7 +332,8 @@ class Refiner:
             contact = best["contact_joints"]
             synced = self.hand.clip_joints(contact - cfg.squeeze_sync_ratio * (best["squeeze_joints"] - contact))
             check = self.linearizer.exact_check(best["wrist_pos"], best["wrist_quat"], synced)
-            if check.penetration == 0.0 and check.self_penetration <= cfg.self_epsilon_m:
+            if (check.penetration == 0.0 and check.self_penetration <= cfg.self_epsilon_m
+                    and not self._below_support(best["wrist_pos"], best["wrist_quat"], synced, best["squeeze_joints"])):
                 best["joints"], best["after"] = synced, check
         return best
 
