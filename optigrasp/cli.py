@@ -394,7 +394,7 @@ def _cmd_train(args) -> int:
     hand = load_hand(args.hand)
     dataset = args.dataset or str(__import__("optigrasp.assets", fromlist=["path"]).path("datasets", hand.name))
     weights = _weights(CVAEConfig().weights, args.weight)
-    config = CVAEConfig(encoder=args.encoder, latent=args.latent, width=args.width, origin=args.origin, weights=tuple(weights.items()))
+    config = CVAEConfig(encoder=args.encoder, latent=args.latent, width=args.width, origin=args.origin, support=args.support, weights=tuple(weights.items()))
     train = TrainConfig(epochs=args.epochs or 60, batch_size=args.batch_size or 128, lr=args.lr, seed=args.seed, fraction=args.fraction, threads=args.threads,
                         kl_warmup_epochs=args.kl_warmup_epochs)
     path = train_cvae(hand, dataset, args.out, config, train, progress=sys.stderr.isatty(), command=command, init=args.init)
@@ -588,8 +588,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=_positive_int, default=256, help="cvae: hidden width of the grasp encoder and decoder")
     p.add_argument("--origin", choices=["wrist", "contacts"], default="wrist",
                    help="cvae: the point whose translation the grasp vector holds (contacts: the contact candidates' centre)")
+    p.add_argument("--support", action="store_true",
+                   help="cvae: the model also reads a support plane (a table under the object) and learns the grasps it leaves")
     p.add_argument("--threads", type=_positive_int, default=2)
-    p.add_argument("--weight", action="append", default=[], metavar="LOSS=W", help="a loss weight (cvae: kl, hand, joint, contact_h2o, contact_o2h, penetration, sample_penetration, sample_contact; "
+    p.add_argument("--weight", action="append", default=[], metavar="LOSS=W", help="a loss weight (cvae: kl, hand, joint, contact_h2o, contact_o2h, penetration, sample_penetration, sample_contact, sample_support; "
                    "refine: contact, penetration, distance); repeatable")
     p.add_argument("--init", help="cvae, completion: start from the weights of this checkpoint of the same kind and sizes (fine-tuning)")
     p.add_argument("--kl-warmup-epochs", type=int, default=5, help="epochs over which the KL weight ramps up (0 when fine-tuning)")

@@ -291,6 +291,11 @@ class PlanConfig:
         learned_steps: steps of the learned refinement (1–3; ``refine="learned"``, ``"learned+nlp"``).
         refine_checkpoint: the learned refinement's checkpoint (default: the shipped one).
         prior_checkpoint: a CVAE checkpoint of the hand (``prior="cvae"``; default: the shipped one).
+        support_prior, support_prior_checkpoint: with a support plane, draw the candidates from a
+            CVAE that reads it (trained with ``optigrasp train cvae --support``): the checkpoint
+            given, else ``prior_checkpoint`` if it reads one, else the hand's shipped one
+            (``assets/checkpoints/cvae_<hand>_support.pt``) when ``prior_checkpoint`` is not
+            given and the hand ships it; ``support_prior=False`` keeps the plain prior.
         stray_spacing_factor: a point whose second-nearest neighbour lies farther than this many
             times the cloud's spacing, or one of a group of fewer than 5 points that nothing
             else comes that near, is a stray (a flying pixel, a segmentation leftover) and is
@@ -351,6 +356,8 @@ class PlanConfig:
     learned_steps: int = 2
     refine_checkpoint: str | None = None
     prior_checkpoint: str | None = None
+    support_prior: bool = True
+    support_prior_checkpoint: str | None = None
     stray_spacing_factor: float = 5.0
     support_reject_depth_m: float | None = 0.03
     support_oversample: int = 4
@@ -406,7 +413,9 @@ class PlanConfig:
             raise InvalidConfig("completion_margin_reach_m must be > 0")
         if not (isinstance(self.learned_steps, int) and 1 <= self.learned_steps <= 3):
             raise InvalidConfig(f"learned_steps must be 1, 2 or 3; got {self.learned_steps!r}")
-        for name in ("completion_checkpoint", "refine_checkpoint", "prior_checkpoint"):
+        if not isinstance(self.support_prior, bool):
+            raise InvalidConfig(f"support_prior must be True or False; got {self.support_prior!r}")
+        for name in ("completion_checkpoint", "refine_checkpoint", "prior_checkpoint", "support_prior_checkpoint"):
             if getattr(self, name) is not None:
                 object.__setattr__(self, name, str(getattr(self, name)))
         from optigrasp.solvers.config import RefineConfig
@@ -461,15 +470,6 @@ class PlanConfig:
 SUPPORT_BELOW_M = 0.005
 SUPPORT_BELOW_SHARE = 0.1
 SUPPORT_LIFT_CLEARANCE_M = 0.002  # a candidate reaching below the table starts this far above it
-
-
-def support_plane_of(plane):
-    """A :class:`~optigrasp.support.SupportPlane` from ``plane`` (one, ``(a, b, c, d)``, or None)."""
-    if plane is None:
-        return None
-    from optigrasp.support import SupportPlane
-
-    return plane if isinstance(plane, SupportPlane) else SupportPlane.from_coefficients(plane)
 
 
 def _check_above(points: np.ndarray, support) -> None:
@@ -698,6 +698,8 @@ def planning_cloud(cloud, *, view: str = "auto", completion: str = "learned", se
     config = config or PlanConfig()
     _choice("view", view, VIEWS)
     _choice("completion", completion, COMPLETIONS)
+    from optigrasp.support import support_plane_of
+
     support = support_plane_of(support_plane)
     say = progress or (lambda line: None)
     seconds: dict[str, float] = {}
@@ -826,9 +828,16 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     t0 = time.perf_counter()
     n_candidates = config.candidates * int(num_grasps)
     if prior == "cvae":
-        from optigrasp.prior.sampler import GraspPrior, shipped_prior
+        from optigrasp.prior.sampler import GraspPrior, shipped_prior, shipped_support_prior
 
         model = shipped_prior(hand) if config.prior_checkpoint is None else GraspPrior.load(hand, config.prior_checkpoint)
+        if support is not None and config.support_prior:  # a prior that knows the table, where there is one
+            if config.support_prior_checkpoint is not None:
+                model = GraspPrior.load(hand, config.support_prior_checkpoint)
+                if not model.reads_support:
+                    raise InvalidConfig(f"support_prior_checkpoint {config.support_prior_checkpoint}: a prior trained without a support plane")
+            elif not model.reads_support and config.prior_checkpoint is None:
+                model = shipped_support_prior(hand) or model
 
     rejected = [0]  # candidates dropped for reaching below the support plane
 
@@ -837,7 +846,8 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         round_seed = int(seed) if round_ == 0 else int(np.random.SeedSequence([int(seed), round_]).generate_state(1)[0])
         screen = support is not None and config.support_reject_depth_m is not None
         if prior == "cvae":  # beside a table, more samples to keep those above it
-            drawn = model.sample(planned_on, n_candidates * (config.support_oversample if screen else 1), seed=round_seed)
+            drawn = model.sample(planned_on, n_candidates * (config.support_oversample if screen else 1), seed=round_seed,
+                                 support_plane=support if model.reads_support else None)
         else:
             from optigrasp.evaluation.datagen import sample_grasps
 
@@ -987,6 +997,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         "ipopt_iterations_mean": float(np.mean(iterations)) if iterations else None,
         "cloud_points": int(len(points)), "stray_points_dropped": n_stray, "provenance": provenance(),
         "support_plane": support.coefficients.tolist() if support is not None else None, "support_rejected": rejected[0],
+        "support_prior": bool(prior == "cvae" and support is not None and model.reads_support),
     }
     say(f"returned {len(out)} grasps in {total:.2f} s")
     return dataclasses.replace(out, meta=meta)

@@ -22,7 +22,7 @@ from optigrasp.collision import IDENTITY, coal_transform, signed_distance
 from optigrasp.errors import InvalidConfig
 from optigrasp.rotations import slerp
 
-__all__ = ["SupportPlane"]
+__all__ = ["SupportPlane", "support_plane_of"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -114,3 +114,10 @@ class SupportPlane:
                            self.clearance(hand, t1, q1, (1 - a) * j1 + a * j2))
             out[i] = best
         return out
+
+
+def support_plane_of(plane):
+    """A :class:`SupportPlane` from ``plane`` (one, ``(a, b, c, d)``, or None)."""
+    if plane is None:
+        return None
+    return plane if isinstance(plane, SupportPlane) else SupportPlane.from_coefficients(plane)

@@ -67,23 +67,42 @@ def load_checkpoint(path, kind: str, hand=None) -> tuple[dict, dict]:
     return state, sidecar
 
 
-def load_init(model: torch.nn.Module, path, kind: str, config: dict, hand=None, ignore: tuple[str, ...] = ()) -> None:
+def load_init(model: torch.nn.Module, path, kind: str, config: dict, hand=None, ignore: tuple[str, ...] = (), widen: bool = False,
+              complete=None) -> None:
     """Load into ``model`` the weights of the ``kind`` checkpoint at ``path`` (fine-tuning), whose
-    sidecar config must equal ``config`` but for the keys in ``ignore``; InvalidConfig if it does not."""
+    sidecar config must equal ``config`` but for the keys in ``ignore``; InvalidConfig if it does not.
+
+    ``widen``: a weight matrix with fewer input columns than the model's takes zeros for the
+    missing last columns (a model given a new input, such as a condition, starts as the
+    checkpoint did: the new input has no effect until trained). ``complete``: a function giving
+    a sidecar's config with the defaults of fields added since it was written.
+    """
     state, side = load_checkpoint(path, kind, hand)
     sizes = lambda c: {k: v for k, v in (c or {}).items() if k not in ignore}  # noqa: E731
-    if sizes(side.get("config")) != sizes(config):
+    if sizes(complete(side.get("config") or {}) if complete else side.get("config")) != sizes(config):
         raise InvalidConfig(f"{path}: a model of other sizes ({sizes(side.get('config'))}) cannot start this run ({sizes(config)})")
+    if widen:
+        own = model.state_dict()
+        for k, v in list(state.items()):
+            w = own.get(k)
+            if w is not None and v.ndim == 2 and w.ndim == 2 and v.shape[0] == w.shape[0] and v.shape[1] < w.shape[1]:
+                state[k] = torch.cat([v, v.new_zeros(v.shape[0], w.shape[1] - v.shape[1])], dim=1)
     model.load_state_dict(state)
 
 
-def shipped_checkpoint(kind: str, hand_name: str) -> pathlib.Path:
-    """Path of the checkpoint of ``kind`` for ``hand_name`` shipped in assets/checkpoints."""
-    path = assets.path("checkpoints", f"{kind}_{hand_name}.pt")
+def shipped_checkpoint(kind: str, hand_name: str, variant: str | None = None) -> pathlib.Path:
+    """Path of the checkpoint of ``kind`` for ``hand_name`` shipped in assets/checkpoints
+    (``<kind>_<hand>.pt``; with ``variant``, ``<kind>_<hand>_<variant>.pt``)."""
+    suffix = f"_{variant}" if variant else ""
+    path = assets.path("checkpoints", f"{kind}_{hand_name}{suffix}.pt")
     if not path.is_file():
-        have = sorted(p.stem for p in assets.path("checkpoints").glob(f"{kind}_*.pt")) if assets.path("checkpoints").is_dir() else []
+        folder = assets.path("checkpoints")
+        stems = sorted(p.stem[len(kind) + 1:] for p in folder.glob(f"{kind}_*.pt")) if folder.is_dir() else []
+        hands = [s[: len(s) - len(suffix)] for s in stems if s.endswith(suffix)]
+        have = [h for h in hands if "_" not in h]  # hand names hold no "_"; the rest are other variants
+        what = f"{kind} ({variant})" if variant else kind
         raise InvalidCheckpoint(
-            f"no shipped {kind} checkpoint for hand {hand_name!r}; shipped: {', '.join(h.split('_', 1)[1] for h in have) or 'none'}"
+            f"no shipped {what} checkpoint for hand {hand_name!r}; shipped: {', '.join(have) or 'none'}"
             f" (train one with `optigrasp train {kind}` and load it by path)"
         )
     return path

@@ -36,6 +36,18 @@ the object (measured: docs/prior.md):
 Both read a signed distance: in training, each object's grid (``optigrasp.prior.data.SDFGrids``,
 inside by the cloud's convex pieces: the nearest normal misjudges points deep inside, where
 the samples are); without one, the nearest cloud point's normal as for ``penetration``.
+
+**A support plane as a condition** (``CVAEConfig.support``): the object stands on a table, and a
+grasp that reaches below it is of no use. Encoder and decoder then also read ``SUPPORT_SIZE``
+numbers — a flag (1: a plane is given), the plane's unit normal (toward the free side) and its
+offset / ``TRANSLATION_SCALE``, in the canonical frame; all zeros: no plane. Training draws, for
+each grasp, planes that touch its object from below and that its hand clears
+(:func:`support_conditions`), so the decoder learns the grasps a table leaves; one more term on
+prior samples decoded with the same plane:
+
+- ``sample_support``: depth of the sampled grasp's deepest hand point below the plane (plus
+  ``SUPPORT_CLEARANCE_M``), for samples given a plane (a mean over the hand's points would
+  read a fingertip 3 cm deep as 0.5 mm).
 """
 
 from __future__ import annotations
@@ -49,14 +61,16 @@ from torch import nn
 from optigrasp.checks import check_count
 from optigrasp.errors import InvalidConfig
 
-__all__ = ["LossWeights", "CVAEConfig", "GraspCVAE", "HandPoints", "GraspCodec", "grasp_codec", "ORIGINS", "LOSS_NAMES", "cvae_losses", "rot6d_to_matrix", "grid_signed_distance"]
+__all__ = ["LossWeights", "CVAEConfig", "SUPPORT_SIZE", "support_conditions", "support_condition", "GraspCVAE", "HandPoints", "GraspCodec", "grasp_codec", "ORIGINS", "LOSS_NAMES", "cvae_losses", "rot6d_to_matrix", "grid_signed_distance"]
 
 TRANSLATION_SCALE = 0.1  # m: wrist translations are of this order around the centroid
 CONTACT_M = 0.005  # a contact candidate within this distance of the cloud touches the object
 NEAR_M = 0.01  # cloud points within this distance of the true hand enter the object→hand loss
 ORIGINS = ("wrist", "contacts")  # the point of the hand whose translation the grasp vector holds
 SAMPLE_CONTACT_M = 0.02  # contact candidates of a sampled grasp within this distance are pulled onto the cloud
-LOSS_NAMES = ("kl", "hand", "joint", "contact_h2o", "contact_o2h", "penetration", "sample_penetration", "sample_contact")
+LOSS_NAMES = ("kl", "hand", "joint", "contact_h2o", "contact_o2h", "penetration", "sample_penetration", "sample_contact", "sample_support")
+SUPPORT_SIZE = 5  # the condition: flag, unit normal (3), offset / TRANSLATION_SCALE
+SUPPORT_CLEARANCE_M = 0.002  # a training grasp's hand clears its drawn plane by this much; sample_support asks it too
 
 
 class LossWeights:
@@ -104,6 +118,8 @@ class CVAEConfig(LossWeights):
         origin: the point whose translation the grasp vector holds: ``wrist`` (the hand's MJCF
             frame; what checkpoints made before the option hold) or ``contacts`` (the centre
             of the contact candidates at the open posture, fixed in the wrist frame).
+        support: whether encoder and decoder read a support plane (``SUPPORT_SIZE`` numbers; see
+            the module docstring); checkpoints made before the option read none.
         weights: the loss weights, by name (DVGG: kl 0.1, hand 30, joint 0.5, contacts 30, penetration 1;
             the terms on prior samples are 0 unless given: a checkpoint made without them keeps its meaning).
     """
@@ -116,6 +132,7 @@ class CVAEConfig(LossWeights):
     n_basis: int = 512
     basis_radius_m: float = 0.15
     origin: str = "wrist"
+    support: bool = False
     weights: tuple[tuple[str, float], ...] = (
         ("kl", 0.1), ("hand", 30.0), ("joint", 0.5), ("contact_h2o", 30.0), ("contact_o2h", 30.0), ("penetration", 1.0),
     )
@@ -130,7 +147,11 @@ class CVAEConfig(LossWeights):
             check_count(name, getattr(self, name))
         if not self.basis_radius_m > 0:
             raise InvalidConfig("basis_radius_m must be > 0")
+        if not isinstance(self.support, bool):
+            raise InvalidConfig(f"support must be True or False, not {self.support!r}")
         self._check_weights()
+        if self.weight("sample_support") > 0 and not self.support:
+            raise InvalidConfig("the sample_support term needs a model that reads a support plane (support=True)")
 
 
 def rot6d_to_matrix(x: torch.Tensor) -> torch.Tensor:
@@ -227,24 +248,84 @@ class GraspCVAE(nn.Module):
             self.object_encoder = BPSEncoder(c.object_features, c.n_basis, c.basis_radius_m)
         else:
             self.object_encoder = PointNetEncoder(c.object_features)
-        self.encoder = _mlp([c.object_features + grasp_size, c.width, c.width, 2 * c.latent])
-        self.decoder = _mlp([c.object_features + c.latent, c.width, c.width, grasp_size])
+        self.n_condition = SUPPORT_SIZE if c.support else 0
+        # the condition comes last in each input, so a model without it widens by zero columns
+        self.encoder = _mlp([c.object_features + grasp_size + self.n_condition, c.width, c.width, 2 * c.latent])
+        self.decoder = _mlp([c.object_features + c.latent + self.n_condition, c.width, c.width, grasp_size])
 
-    def encode(self, features: torch.Tensor, grasp: torch.Tensor):
-        mu, logvar = self.encoder(torch.cat([features, grasp], dim=-1)).chunk(2, dim=-1)
+    def _with_condition(self, parts: list, condition: torch.Tensor | None) -> torch.Tensor:
+        if self.n_condition:
+            if condition is None:  # no plane
+                condition = parts[0].new_zeros(parts[0].shape[0], self.n_condition)
+            parts = [*parts, condition.expand(parts[0].shape[0], -1)]
+        elif condition is not None:
+            raise InvalidConfig("this CVAE reads no support plane (trained without one)")
+        return torch.cat(parts, dim=-1)
+
+    def encode(self, features: torch.Tensor, grasp: torch.Tensor, condition: torch.Tensor | None = None):
+        mu, logvar = self.encoder(self._with_condition([features, grasp], condition)).chunk(2, dim=-1)
         return mu, logvar.clamp(-10, 10)
 
-    def decode(self, features: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        return self.decoder(torch.cat([features, z], dim=-1))
+    def decode(self, features: torch.Tensor, z: torch.Tensor, condition: torch.Tensor | None = None) -> torch.Tensor:
+        return self.decoder(self._with_condition([features, z], condition))
 
-    def forward(self, cloud: torch.Tensor, grasp: torch.Tensor, noise: torch.Tensor, prior_noise: torch.Tensor | None = None):
+    def forward(self, cloud: torch.Tensor, grasp: torch.Tensor, noise: torch.Tensor, prior_noise: torch.Tensor | None = None,
+                condition: torch.Tensor | None = None):
         """Reconstructed grasp vectors, mu, logvar (training: z = mu + σ · noise), and the grasps
-        decoded from ``prior_noise`` (z drawn from the prior; None when not given)."""
+        decoded from ``prior_noise`` (z drawn from the prior; None when not given); ``condition``:
+        (B, SUPPORT_SIZE) support planes (a model with ``support``; None: no plane)."""
         f = self.object_encoder(cloud)
-        mu, logvar = self.encode(f, grasp)
+        mu, logvar = self.encode(f, grasp, condition)
         z = mu + torch.exp(0.5 * logvar) * noise
-        sampled = None if prior_noise is None else self.decode(f, prior_noise)
-        return self.decode(f, z), mu, logvar, sampled
+        sampled = None if prior_noise is None else self.decode(f, prior_noise, condition)
+        return self.decode(f, z, condition), mu, logvar, sampled
+
+
+def support_condition(normal: np.ndarray, offset: float) -> torch.Tensor:
+    """The (1, SUPPORT_SIZE) condition of the plane normal·x = offset (canonical frame, unit normal)."""
+    n = np.asarray(normal, dtype=float)
+    return torch.tensor([[1.0, *n, float(offset) / TRANSLATION_SCALE]], dtype=torch.float32)
+
+
+def support_conditions(cloud: torch.Tensor, hand_pts: torch.Tensor, radius: torch.Tensor, generator: torch.Generator,
+                       tries: int = 16, none_share: float = 0.2, axis_share: float = 0.5, tilt_rad: float = 0.2,
+                       gap_m: float = 0.003) -> torch.Tensor:
+    """(B, SUPPORT_SIZE) training conditions: for each grasp, a plane under its object that its
+    hand clears.
+
+    Each of ``tries`` candidate normals is drawn uniformly on the sphere or (``axis_share``) along
+    a principal axis of the object, either sign, tilted by up to ``tilt_rad`` (objects rest on
+    their faces); the plane touches the cloud's lowest point along it, lowered by up to ``gap_m``
+    (a fitted table and a sampled surface do not meet exactly). The first plane that the hand
+    points (B, Nh, 3; ``radius`` (Nh,) of each) clear by ``SUPPORT_CLEARANCE_M`` is the grasp's;
+    a grasp that clears none, and ``none_share`` of the others, gets no plane (zeros).
+    ``cloud``: (B, N, 3) in the frame of the hand points, centred on the object.
+    """
+    B = cloud.shape[0]
+    g = generator
+    u = torch.randn(B, tries, 3, generator=g)
+    # principal axes of each cloud (the batch is rotated by its augmentation, so not the coordinate axes)
+    cov = torch.einsum("bni,bnj->bij", cloud, cloud) / cloud.shape[1]
+    axes = torch.linalg.eigh(cov).eigenvectors  # (B, 3, 3), columns
+    pick = torch.randint(0, 3, (B, tries), generator=g)
+    sign = torch.randint(0, 2, (B, tries, 1), generator=g).float() * 2 - 1
+    along = torch.gather(axes.transpose(1, 2), 1, pick[..., None].expand(-1, -1, 3)) * sign
+    along = along + torch.tan(torch.rand(B, tries, 1, generator=g) * tilt_rad) * _unit(torch.randn(B, tries, 3, generator=g))
+    use_axis = (torch.rand(B, tries, 1, generator=g) < axis_share).float()
+    n = _unit(use_axis * along + (1 - use_axis) * u)
+    offset = torch.einsum("bki,bni->bkn", n, cloud).min(dim=2).values - torch.rand(B, tries, generator=g) * gap_m
+    clear = (torch.einsum("bki,bhi->bkh", n, hand_pts) - radius).min(dim=2).values - offset  # (B, tries)
+    ok = clear >= SUPPORT_CLEARANCE_M
+    first = torch.argmax(ok.float(), dim=1)
+    has = ok.any(dim=1) & (torch.rand(B, generator=g) >= none_share)
+    n_sel = n[torch.arange(B), first]
+    d_sel = offset[torch.arange(B), first]
+    cond = torch.cat([torch.ones(B, 1), n_sel, d_sel[:, None] / TRANSLATION_SCALE], dim=1)
+    return cond * has[:, None].float()
+
+
+def _unit(v: torch.Tensor) -> torch.Tensor:
+    return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-9)
 
 
 MAX_KEY_POINTS = 160  # collision-geom key points kept for the losses (Allegro has 144, LEAP 744)
@@ -302,13 +383,14 @@ def grid_signed_distance(values: torch.Tensor, lo: torch.Tensor, hi: torch.Tenso
 
 def cvae_losses(hand_points: HandPoints, codec: GraspCodec, pred: torch.Tensor, target: torch.Tensor,
                 mu: torch.Tensor, logvar: torch.Tensor, cloud: torch.Tensor, normals: torch.Tensor,
-                sampled: torch.Tensor | None = None, signed_distance=None) -> dict:
+                sampled: torch.Tensor | None = None, signed_distance=None, condition: torch.Tensor | None = None) -> dict:
     """The named losses (see the module docstring) of predicted grasp vectors against the true ones.
 
     ``cloud``, ``normals``: (B, N, 3) the object's points and outward normals, canonical frame.
     ``sampled``: (B, size) grasps decoded from the prior for the same clouds; without them the
-    two ``sample_*`` terms are absent. ``signed_distance``: a function of hand points (B, Nh, 3)
-    giving their signed distance to each object (B, Nh), for those terms.
+    ``sample_*`` terms are absent. ``signed_distance``: a function of hand points (B, Nh, 3)
+    giving their signed distance to each object (B, Nh), for those terms. ``condition``: the
+    (B, SUPPORT_SIZE) support planes the grasps were decoded with (``sample_support``).
     """
     t_p, R_p, thn_p, th_p = codec.decode(pred)
     t_g, R_g, thn_g, th_g = codec.decode(target)
@@ -343,4 +425,9 @@ def cvae_losses(hand_points: HandPoints, codec: GraspCodec, pred: torch.Tensor, 
         d_c = d_s[:, :nc]
         near_s = (d_c < SAMPLE_CONTACT_M).float()
         out["sample_contact"] = (d_c * near_s).sum() / near_s.sum().clamp_min(1.0)
+        if condition is not None:
+            flag, normal, offset = condition[:, 0], condition[:, 1:4], condition[:, 4] * TRANSLATION_SCALE
+            height = torch.einsum("bi,bhi->bh", normal, H_s) - hand_points.radius - offset[:, None]
+            below = torch.relu(SUPPORT_CLEARANCE_M - height).max(dim=1).values  # the deepest point, as a clearance reads it
+            out["sample_support"] = (below * flag).sum() / flag.sum().clamp_min(1.0)
     return out

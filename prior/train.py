@@ -29,7 +29,7 @@ from optigrasp.checks import check_count
 from optigrasp.dataset import GraspDataset
 from optigrasp.errors import InvalidConfig
 from optigrasp.prior.checkpoint import TrainingState, claim_run, save_checkpoint
-from optigrasp.prior.cvae import LOSS_NAMES, CVAEConfig, GraspCodec, GraspCVAE, HandPoints, cvae_losses, grasp_codec, grid_signed_distance
+from optigrasp.prior.cvae import LOSS_NAMES, CVAEConfig, GraspCodec, GraspCVAE, HandPoints, cvae_losses, grasp_codec, grid_signed_distance, support_conditions
 from optigrasp.prior.data import SDFGrids, TrainingSet, augment, build_sdf_grids, build_training_set, dataset_hash
 from optigrasp.prior.sampler import KIND
 from optigrasp.provenance import provenance
@@ -117,6 +117,20 @@ def samples_weighted(config: CVAEConfig) -> bool:
     return any(config.weight(n) > 0 for n in LOSS_NAMES if n.startswith("sample_"))
 
 
+def grids_weighted(config: CVAEConfig) -> bool:
+    """Whether training reads the objects' signed distance grids (the sample terms that need them)."""
+    return config.weight("sample_penetration") > 0 or config.weight("sample_contact") > 0
+
+
+def batch_conditions(model: GraspCVAE, hand_points: HandPoints, codec: GraspCodec, cloud, grasp, g: torch.Generator):
+    """The support planes of a batch (a model that reads them), else None."""
+    if not model.n_condition:
+        return None
+    with torch.no_grad():
+        t, R, _, joints = codec.decode(grasp)
+        return support_conditions(cloud, hand_points(t, R, joints), hand_points.radius, g)
+
+
 def evaluate(model, hand_points, codec, ts: TrainingSet, config: CVAEConfig, seed: int, batch: int = 256, sdf: SDFGrids | None = None) -> dict:
     """Mean losses over ``ts`` (fixed point subsets and noise from ``seed``, no rotation; the
     ``sample_*`` terms on ``sdf``'s grids when given)."""
@@ -130,8 +144,9 @@ def evaluate(model, hand_points, codec, ts: TrainingSet, config: CVAEConfig, see
             cloud, normals, grasp, obj, A = batch_tensors(ts, idx, codec, config.n_points, rng, -1.0, with_frames=True)
             noise = torch.randn(len(idx), config.latent, generator=g)
             prior_noise = torch.randn(len(idx), config.latent, generator=g)
-            pred, mu, logvar, sampled = model(cloud, grasp, noise, prior_noise)
-            losses = cvae_losses(hand_points, codec, pred, grasp, mu, logvar, cloud, normals, sampled, sdf_lookup(sdf, obj, A))
+            cond = batch_conditions(model, hand_points, codec, cloud, grasp, g)
+            pred, mu, logvar, sampled = model(cloud, grasp, noise, prior_noise, cond)
+            losses = cvae_losses(hand_points, codec, pred, grasp, mu, logvar, cloud, normals, sampled, sdf_lookup(sdf, obj, A), cond)
             for n, v in losses.items():
                 sums[n] += float(v) * len(idx)
     model.train()
@@ -173,7 +188,7 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
     train_set, val_set = split_objects(ts, train.val_fraction, train.seed)
     with_samples = samples_weighted(config)
     train_sdf = val_sdf = None
-    if with_samples:  # the sample_* terms read each object's signed distance grid, built once per run
+    if grids_weighted(config):  # those sample_* terms read each object's signed distance grid, built once per run
         sdf_path = out / "sdf.npz"
         if sdf_path.is_file():
             sdf = SDFGrids.load(sdf_path)
@@ -189,7 +204,9 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
     if init is not None:
         from optigrasp.prior.checkpoint import load_init
 
-        load_init(model, init, KIND, config.to_dict(), hand, ignore=("weights",))  # loss weights may change
+        # loss weights may change, and a model without the support condition may start one with it
+        load_init(model, init, KIND, config.to_dict(), hand, ignore=("weights", "support"), widen=True,
+                  complete=lambda c: CVAEConfig.from_dict(c).to_dict())
     opt = torch.optim.Adam(model.parameters(), lr=train.lr)
     steps_per_epoch = int(np.ceil(len(train_set) / train.batch_size))
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=train.epochs * steps_per_epoch, eta_min=train.lr / 20)
@@ -210,8 +227,9 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
             cloud, normals, grasp, obj, A = batch_tensors(train_set, idx, codec, config.n_points, rng, train.augment_rad, with_frames=True)
             noise = torch.randn(len(idx), config.latent, generator=g)
             prior_noise = torch.randn(len(idx), config.latent, generator=g) if with_samples else None
-            pred, mu, logvar, sampled = model(cloud, grasp, noise, prior_noise)
-            losses = cvae_losses(hand_points, codec, pred, grasp, mu, logvar, cloud, normals, sampled, sdf_lookup(train_sdf, obj, A))
+            cond = batch_conditions(model, hand_points, codec, cloud, grasp, g)
+            pred, mu, logvar, sampled = model(cloud, grasp, noise, prior_noise, cond)
+            losses = cvae_losses(hand_points, codec, pred, grasp, mu, logvar, cloud, normals, sampled, sdf_lookup(train_sdf, obj, A), cond)
             loss = total_loss(losses, config, kl_scale)
             opt.zero_grad()
             loss.backward()

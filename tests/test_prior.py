@@ -16,7 +16,7 @@ from optigrasp.cloud import principal_frame
 from optigrasp.contacts import farthest_point_sampling
 from optigrasp.errors import InvalidCheckpoint, InvalidConfig, InvalidPointCloud
 from optigrasp.prior.checkpoint import load_checkpoint, save_checkpoint
-from optigrasp.prior.cvae import LOSS_NAMES, CVAEConfig, GraspCodec, GraspCVAE, HandPoints, cvae_losses, grid_signed_distance
+from optigrasp.prior.cvae import LOSS_NAMES, CVAEConfig, GraspCodec, GraspCVAE, HandPoints, cvae_losses, grid_signed_distance, support_conditions
 from optigrasp.prior.data import TrainingSet, augment, build_sdf_grids
 from optigrasp.prior.sampler import KIND, GraspPrior
 from optigrasp.prior.train import batch_tensors
@@ -104,23 +104,36 @@ def tiny_set(hand, rng, k=24):
     )
 
 
+def planes_under(cloud: torch.Tensor, g: torch.Generator) -> torch.Tensor:
+    """(B, 5) support conditions: a random unit normal per cloud, the plane touching it from below."""
+    from optigrasp.prior.cvae import TRANSLATION_SCALE
+
+    n = torch.randn(cloud.shape[0], 3, generator=g)
+    n = n / n.norm(dim=1, keepdim=True)
+    d = torch.einsum("bi,bni->bn", n, cloud).min(dim=1).values
+    return torch.cat([torch.ones(len(n), 1), n, d[:, None] / TRANSLATION_SCALE], dim=1)
+
+
 @pytest.mark.parametrize("name", LOSS_NAMES)
 def test_a_training_step_on_a_loss_lowers_it(allegro, rng, name):
     ts = tiny_set(allegro, rng)
     codec = GraspCodec(allegro.joint_lower, allegro.joint_upper)
     points = HandPoints(allegro)
     torch.manual_seed(1)
-    config = CVAEConfig(width=64, object_features=64, n_points=256, n_basis=128)
+    config = CVAEConfig(width=64, object_features=64, n_points=256, n_basis=128, support=name == "sample_support")
     model = GraspCVAE(config, codec.size)
     cloud, normals, grasp = batch_tensors(ts, np.arange(len(ts)), codec, 256, np.random.default_rng(0), 0.2)
     noise = torch.randn(len(ts), config.latent, generator=torch.Generator().manual_seed(0))
     opt = torch.optim.SGD(model.parameters(), lr=1e-3)
 
     prior_noise = torch.randn(len(ts), config.latent, generator=torch.Generator().manual_seed(1))
+    cond = None
+    if config.support:  # planes touching the sphere from below along random directions (its wraps clear none)
+        cond = planes_under(cloud, torch.Generator().manual_seed(2))
 
     def loss():
-        pred, mu, logvar, sampled = model(cloud, grasp, noise, prior_noise)
-        return cvae_losses(points, codec, pred, grasp, mu, logvar, cloud, normals, sampled)[name]
+        pred, mu, logvar, sampled = model(cloud, grasp, noise, prior_noise, cond)
+        return cvae_losses(points, codec, pred, grasp, mu, logvar, cloud, normals, sampled, condition=cond)[name]
 
     before, after = loss_before_and_after_a_step(loss, opt)
     if name in ("penetration", "sample_penetration") and before == 0:
@@ -362,3 +375,87 @@ def test_fine_tuning_needs_a_model_of_the_same_sizes(tmp_path, tiny_prior, alleg
     path = save_checkpoint(tmp_path / "c.pt", tiny_prior.model.state_dict(), tiny_prior.sidecar)
     with pytest.raises(InvalidConfig, match="other sizes"):
         train_cvae(allegro, dataset, tmp_path / "run", CVAEConfig(), TrainConfig(epochs=1, fraction=0.02, threads=1), progress=False, init=path)
+
+
+# --- a support plane as a condition (a table under the object) ---------------------------------
+
+
+def support_prior(tiny_prior, tmp_path, widened: bool = False) -> GraspPrior:
+    """A tiny prior that reads a support plane: random weights, or ``widened`` from ``tiny_prior``."""
+    from optigrasp.prior.checkpoint import load_init
+
+    config = dataclasses.replace(tiny_prior.config, support=True)
+    torch.manual_seed(3)
+    model = GraspCVAE(config, tiny_prior.codec.size)
+    if widened:
+        plain = save_checkpoint(tmp_path / "plain.pt", tiny_prior.model.state_dict(), tiny_prior.sidecar)
+        load_init(model, plain, KIND, config.to_dict(), tiny_prior.hand, ignore=("support",), widen=True)
+    path = save_checkpoint(tmp_path / "support.pt", model.state_dict(), {**tiny_prior.sidecar, "config": config.to_dict()})
+    return GraspPrior.load(tiny_prior.hand, path)
+
+
+def test_a_plain_prior_widened_to_read_a_plane_starts_as_it_was(tiny_prior, tmp_path):
+    """Fine-tuning a plain checkpoint into one that reads a support plane: the new inputs start at
+    zero, so the grasps are the plain prior's, with a plane or without; a plain prior refuses one."""
+    p, _ = blob_cloud()
+    plane = (0.0, 0.0, 1.0, -float(p[:, 2].min()))
+    wide = support_prior(tiny_prior, tmp_path, widened=True)
+    assert wide.reads_support and not tiny_prior.reads_support
+    a = tiny_prior.sample(p, 8, seed=0)
+    for b in (wide.sample(p, 8, seed=0), wide.sample(p, 8, seed=0, support_plane=plane)):
+        np.testing.assert_allclose(b.wrist_pos, a.wrist_pos, atol=1e-6)
+        np.testing.assert_allclose(b.joints, a.joints, atol=1e-6)
+    with pytest.raises(InvalidConfig, match="trained without a support plane"):
+        tiny_prior.sample(p, 4, support_plane=plane)
+    with pytest.raises(InvalidConfig, match="must not be zero"):
+        wide.sample(p, 4, support_plane=(0.0, 0.0, 0.0, 0.0))
+    with pytest.raises(InvalidConfig, match="sample_support"):
+        CVAEConfig(weights=(("sample_support", 1.0),))
+
+
+def test_a_moved_cloud_and_its_plane_give_moved_grasps(tiny_prior, tmp_path, rng):
+    """The plane enters in the canonical frame: moved with the cloud, the same grasps moved; another
+    plane, other grasps."""
+    from optigrasp.support import SupportPlane
+
+    prior = support_prior(tiny_prior, tmp_path)
+    p, _ = blob_cloud()
+    plane = SupportPlane(np.array([0.0, 0.6, 0.8]), float((p @ [0.0, 0.6, 0.8]).min()))
+    a = prior.sample(p, 8, seed=0, support_plane=plane)
+    M = random_rigid(rng)
+    b = prior.sample(p @ M[:3, :3].T + M[:3, 3], 8, seed=0, support_plane=plane.transformed(M))
+    np.testing.assert_allclose(b.wrist_pos, a.wrist_pos @ M[:3, :3].T + M[:3, 3], atol=1e-5)
+    np.testing.assert_allclose(b.joints, a.joints, atol=1e-5)
+    assert b.meta["support_plane"] == pytest.approx(list(plane.transformed(M).coefficients))
+    other = prior.sample(p, 8, seed=0, support_plane=SupportPlane(np.array([1.0, 0.0, 0.0]), float(p[:, 0].min())))
+    assert np.abs(other.wrist_pos - a.wrist_pos).max() > 1e-4
+
+
+def test_training_planes_lie_under_the_object_and_clear_the_true_hand(allegro, rng):
+    """Each grasp's drawn plane touches its object from below (no cloud point beneath it) and its
+    true hand clears it; deterministic for a generator's seed."""
+    from optigrasp.prior.cvae import SUPPORT_CLEARANCE_M, TRANSLATION_SCALE
+
+    ts = tiny_set(allegro, rng)
+    codec = GraspCodec(allegro.joint_lower, allegro.joint_upper)
+    points = HandPoints(allegro)
+    cloud, _, grasp = batch_tensors(ts, np.arange(len(ts)), codec, 256, np.random.default_rng(0), 0.2)
+    t, R, _, th = codec.decode(grasp)
+    H = points(t, R, th)
+    # the sphere's wraps reach below every plane under it: each grasp's hand pushed 3 cm off
+    # the sphere along its own direction becomes a grasp from one side (planes on the far side clear it)
+    away = torch.tensor(rng.normal(size=(len(ts), 1, 3)), dtype=torch.float32)
+    away = away / away.norm(dim=-1, keepdim=True)
+    H = H + 0.08 * away
+    cond = support_conditions(cloud, H, points.radius, torch.Generator().manual_seed(0), none_share=0.25)
+    again = support_conditions(cloud, H, points.radius, torch.Generator().manual_seed(0), none_share=0.25)
+    torch.testing.assert_close(cond, again, rtol=0, atol=0)
+    given = cond[:, 0] == 1
+    assert 0.3 < float(given.float().mean()) < 1.0  # some planes, and a share without
+    assert torch.all(cond[~given] == 0)
+    n, d = cond[given, 1:4], cond[given, 4] * TRANSLATION_SCALE
+    torch.testing.assert_close(n.norm(dim=1), torch.ones(len(n)))
+    heights = torch.einsum("bi,bni->bn", n, cloud[given]) - d[:, None]
+    assert float(heights.min()) >= -1e-6 and float(heights.min(dim=1).values.max()) < 0.004  # touches, 3 mm gap at most
+    clear = (torch.einsum("bi,bhi->bh", n, H[given]) - points.radius).min(dim=1).values - d
+    assert float(clear.min()) >= SUPPORT_CLEARANCE_M - 1e-6
