@@ -2,7 +2,7 @@
 
     python benchmarks/bench_prior.py [--hand allegro] [--checkpoint PATH] [--objects validation] [--per-object 8]
                                      [--baseline-objects 10] [--baseline-attempts 150] [--coverage-objects 20]
-                                     [--judge-workers 2] [--seed 0] [--temperature 1] [--json OUT.json]
+                                     [--judge-workers 2] [--seed 0] [--temperature 1] [--support] [--json OUT.json]
 
 For every object of ``--objects`` (a set name or comma-separated names): 2048 surface samples of
 its mesh, moved to a random rigid frame (seeded per object), are the cloud; the prior samples
@@ -21,6 +21,14 @@ iterations per grasp, sampling seconds, seconds per refined grasp (sampling + NL
 judged-successful grasp; diversity (mean joint std of successful grasps); the seed's coverage
 rate on ``--coverage-objects`` training objects (their dataset grasps are the positives G*; 64
 samples each, 2 cm).
+
+``--support`` stands every object on a table in one of its stable poses (trimesh's
+``compute_stable_poses``, drawn by probability with the seeds of ``bench_plan.py --support``): a
+prior that reads a support plane samples with it (one that does not, without); the raw samples'
+share whose hand stays within 1 mm above the table is printed; samples reaching below it are
+lifted along its normal to 2 mm clear (as the planner does) and refined with the table
+(``ObjectGeometry.with_support``), the refined grasps' motion (pregrasp, grasp, squeeze) checked
+against it; the judge has no table (the fc protocol).
 """
 
 import os
@@ -102,8 +110,11 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--temperature", type=float, default=1.0, help="the prior's latents drawn from N(0, T² I)")
     parser.add_argument("--refine-set", action="append", default=[], metavar="NAME=JSON", help="a RefineConfig field over the hand's defaults; repeatable")
+    parser.add_argument("--support", action="store_true", help="every object on a table in a stable pose (see the docstring)")
     parser.add_argument("--json", type=pathlib.Path, help="write the figures here")
     args = parser.parse_args()
+    if args.support and args.baseline_objects:
+        parser.error("--support measures the prior only: add --baseline-objects 0")
 
     import torch
 
@@ -127,6 +138,7 @@ def main() -> int:
     keys = ("raw", "cvae_nlp", "cvae_nlp_best_half", "sampling_raw", "sampling_nlp")
     rows = {k: {"success": [], "penetration_mm": [], "self_mm": [], "sample_seconds": [], "nlp_seconds": [], "ipopt": [], "joint_std": [], "status": []} for k in keys}
     max_frame_diff = 0.0
+    table_clearance = {"raw": [], "cvae_nlp": []}  # with --support: each grasp's lowest clearance of the table, m
     t_start = time.perf_counter()
     prior.sample(np.random.default_rng(0).normal(size=(500, 3)) * 0.03, 4)  # warm-up (first torch call)
     for n_obj, name in enumerate(names):
@@ -135,13 +147,30 @@ def main() -> int:
         points, _ = trimesh.sample.sample_surface(mesh, 2048, seed=int(rng.integers(2**31)))
         M = random_rigid(rng)
         cloud = points @ M[:3, :3].T + M[:3, 3]
+        table = None
+        if args.support:  # a stable pose on a table (z = 0 after its transform), seeded per object as bench_plan.py
+            from optigrasp.support import SupportPlane
+
+            poses, probability = mesh.compute_stable_poses()
+            pose = poses[np.random.default_rng([args.seed, n_obj, 5]).choice(len(poses), p=probability / probability.sum())]
+            table = SupportPlane(np.array([0.0, 0.0, 1.0]), 0.0).transformed(np.linalg.inv(pose))  # in the mesh frame
+        told = lambda T: table.transformed(T) if table is not None and prior.reads_support else None  # noqa: E731
         t0 = time.perf_counter()
-        in_frame = prior.sample(cloud, args.per_object, seed=args.seed, temperature=args.temperature)
+        in_frame = prior.sample(cloud, args.per_object, seed=args.seed, temperature=args.temperature, support_plane=told(M))
         sample_s = time.perf_counter() - t0
         raw = in_frame.transformed(np.linalg.inv(M))
-        same = prior.sample(points, args.per_object, seed=args.seed, temperature=args.temperature)
+        same = prior.sample(points, args.per_object, seed=args.seed, temperature=args.temperature, support_plane=told(np.eye(4)))
         max_frame_diff = max(max_frame_diff, float(np.abs(same.wrist_pos - raw.wrist_pos).max()), float(np.abs(same.joints - raw.joints).max()))
         obj = load_object(name)
+        to_refine, refine_on = raw, obj
+        if table is not None:
+            import dataclasses
+
+            clear = np.array([table.clearance(hand, raw.wrist_pos[k], raw.wrist_quat[k], raw.joints[k]) for k in range(len(raw))])
+            table_clearance["raw"].extend(clear.tolist())
+            lift = np.maximum(0.0, 0.002 - clear)[:, None] * table.normal
+            to_refine = dataclasses.replace(raw, wrist_pos=raw.wrist_pos + lift, pregrasp_wrist_pos=raw.pregrasp_wrist_pos + lift)
+            refine_on = obj.with_support(table)
 
         def record(key, grasps, verdict, seconds, res=None, keep=None):
             # keep: the indices the row returns (default all); its seconds and iterations count
@@ -162,8 +191,10 @@ def main() -> int:
 
         v_raw = judged(hand, obj, raw, args.judge_workers)
         record("raw", raw, v_raw, sample_s)
-        res = refine(hand, obj, raw, config)
+        res = refine(hand, refine_on, to_refine, config)
         v_ref = judged(hand, obj, res.grasps, args.judge_workers)
+        if table is not None:
+            table_clearance["cvae_nlp"].extend(table.motion_clearance(hand, res.grasps).tolist())
         record("cvae_nlp", res.grasps, v_ref, sample_s, res)
         record("cvae_nlp_best_half", res.grasps, v_ref, sample_s, res, keep=best_half(res))
         line = f"{name:16s} raw {v_raw.success.mean():5.0%}  cvae→nlp {v_ref.success.mean():5.0%}  sample {1e3 * sample_s:6.1f} ms  nlp median {np.median(res.seconds):.3f} s"
@@ -208,12 +239,21 @@ def main() -> int:
     if "cvae_nlp" in summary and summary.get("sampling_nlp", {}).get("seconds_per_success"):
         ratio = summary["sampling_nlp"]["seconds_per_success"] / summary["cvae_nlp"]["seconds_per_success"]
         print(f"seconds per judged-successful grasp: sampling→nlp / cvae→nlp = {ratio:.1f}×")
-    print(f"coverage rate (2 cm, {len(coverage)} training objects, 64 samples): {100 * np.mean(coverage):.1f} %")
+    if coverage:
+        print(f"coverage rate (2 cm, {len(coverage)} training objects, 64 samples): {100 * np.mean(coverage):.1f} %")
     print(f"same cloud in the mesh frame and in a random frame: grasps differ by at most {max_frame_diff:.2g} (m or rad)")
+    above = {}
+    if args.support:
+        for key, c in table_clearance.items():
+            c = np.array(c)
+            above[key] = {"above_1mm": float(np.mean(c >= -0.001)), "within_1cm": float(np.mean(c >= -0.01)), "median_mm": float(1000 * np.median(c))}
+        print(f"on tables ({'the prior told of them' if prior.reads_support else 'the prior not told'}): raw samples within 1 mm above "
+              f"{100 * above['raw']['above_1mm']:.1f} %, within 1 cm {100 * above['raw']['within_1cm']:.1f} % (median {above['raw']['median_mm']:.1f} mm); "
+              f"refined grasps' motion within 1 mm above {100 * above['cvae_nlp']['above_1mm']:.1f} %")
     timings = {"seconds_total": time.perf_counter() - t_start}
     print(f"total {timings['seconds_total']:.0f} s")
     if args.json:
-        out = {"summary": summary, "coverage_rate": float(np.mean(coverage)) if coverage else None, "max_frame_difference": max_frame_diff,
+        out = {"summary": summary, "table": above or None, "coverage_rate": float(np.mean(coverage)) if coverage else None, "max_frame_difference": max_frame_diff,
                "objects": names, "per_object": args.per_object, "checkpoint": prior.sidecar.get("dataset_hash"),
                "checkpoint_sidecar": {k: prior.sidecar.get(k) for k in ("hand", "encoder", "latent", "dataset_hash", "commit", "final_val_losses")},
                "argv": sys.argv[1:], "provenance": provenance(), **timings}

@@ -122,6 +122,29 @@ def test_refinement_keeps_the_grasp_its_squeeze_and_its_pregrasp_above_the_plane
     assert np.mean(plane.motion_clearance(allegro, blind.grasps) < -0.005) > 0.5
 
 
+def test_the_shipped_table_aware_prior_draws_its_samples_above_the_table(allegro):
+    """Bundled validation objects in their most probable stable pose, in a random frame: the
+    prior told of the table keeps many times more of its samples above it than the plain one."""
+    from optigrasp.objects import object_path, resolve_object_names
+    from optigrasp.prior.sampler import shipped_prior, shipped_support_prior
+
+    told, plain = shipped_support_prior(allegro), shipped_prior(allegro)
+    assert told is not None and told.reads_support and not plain.reads_support
+    rng = np.random.default_rng(0)
+    near = {"told": [], "plain": []}
+    for name in resolve_object_names("validation")[::16]:
+        mesh = trimesh.load(object_path(name), force="mesh")
+        poses, probability = mesh.compute_stable_poses()
+        table = SupportPlane(np.array([0.0, 0.0, 1.0]), 0.0).transformed(np.linalg.inv(poses[np.argmax(probability)]))
+        T = rigid(rng)
+        cloud = np.asarray(trimesh.sample.sample_surface(mesh, 2048, seed=0)[0]) @ T[:3, :3].T + T[:3, 3]
+        plane = table.transformed(T)
+        for key, g in (("told", told.sample(cloud, 32, seed=0, support_plane=plane)), ("plain", plain.sample(cloud, 32, seed=0))):
+            near[key].extend(plane.clearance(allegro, g.wrist_pos[k], g.wrist_quat[k], g.joints[k]) >= -0.01 for k in range(len(g)))
+    # measured: 58.8 % against 6.9 % of the 160 samples within 1 cm (none on the flat blob_533 lying on its face)
+    assert np.mean(near["told"]) >= 0.4 and np.mean(near["told"]) >= 3 * np.mean(near["plain"])
+
+
 @pytest.mark.slow
 def test_plan_grasp_on_a_table_keeps_every_grasp_above_it(allegro, box, rng):
     mesh, obj = box
@@ -132,7 +155,7 @@ def test_plan_grasp_on_a_table_keeps_every_grasp_above_it(allegro, box, rng):
     grasps = optigrasp.plan_grasp(cloud, num_grasps=3, seed=0, support_plane=told.coefficients)
     assert (grasps.status == "verified").sum() >= 2
     assert told.motion_clearance(allegro, grasps).min() >= -0.001 - 1e-6
-    assert np.allclose(grasps.meta["support_plane"], told.coefficients)
+    assert np.allclose(grasps.meta["support_plane"], told.coefficients) and grasps.meta["support_prior"]
     verdict = optigrasp.judge(allegro, obj, grasps.transformed(np.linalg.inv(T)).subset(grasps.status == "verified"))
     assert verdict.success.mean() >= 0.5
 
