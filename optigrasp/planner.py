@@ -34,7 +34,8 @@ Stages 1–4 are :func:`planning_cloud`: what the grasps are planned on.
 **A support plane** (``support_plane=(a, b, c, d)``, the table ``a x + b y + c z + d = 0`` under
 the object in the cloud's frame, (a, b, c) toward the object; :class:`~optigrasp.support.SupportPlane`):
 the hand may not reach below it. Completed and widened points below it are dropped (the hidden
-side of an object does not go through its table); of ``support_oversample`` times the candidates,
+side of an object does not go through its table); of ``support_oversample`` times the candidates
+(``PlanConfig.support_prior``: from a CVAE that reads the plane),
 those whose hand reaches more than ``support_reject_depth_m`` below it are not refined and the
 others start lifted clear of it, with up to ``support_extra_rounds`` more rounds drawn; the NLP
 keeps every collision geom above it
@@ -291,11 +292,15 @@ class PlanConfig:
         learned_steps: steps of the learned refinement (1–3; ``refine="learned"``, ``"learned+nlp"``).
         refine_checkpoint: the learned refinement's checkpoint (default: the shipped one).
         prior_checkpoint: a CVAE checkpoint of the hand (``prior="cvae"``; default: the shipped one).
-        support_prior, support_prior_checkpoint: with a support plane, draw the candidates from a
-            CVAE that reads it (trained with ``optigrasp train cvae --support``): the checkpoint
-            given, else ``prior_checkpoint`` if it reads one, else the hand's shipped one
-            (``assets/checkpoints/cvae_<hand>_support.pt``) when ``prior_checkpoint`` is not
-            given and the hand ships it; ``support_prior=False`` keeps the plain prior.
+        support_prior, support_prior_checkpoint: with a support plane and ``support_prior=True``,
+            draw the candidates from a CVAE that reads it (trained with ``optigrasp train cvae
+            --support``): the checkpoint given, else ``prior_checkpoint`` if it reads one, else the
+            hand's shipped one (``assets/checkpoints/cvae_<hand>_support.pt``) when
+            ``prior_checkpoint`` is not given and the hand ships it. Off by default: on the 65
+            validation objects on tables it held as many grasps as the screened plain prior
+            (complete clouds and single views alike) for more candidates per grasp, since fewer of
+            its samples are screened out and more rounds are tried on hard objects (docs/planner.md,
+            "On a table"). A ``prior_checkpoint`` that reads a plane is always given it.
         stray_spacing_factor: a point whose second-nearest neighbour lies farther than this many
             times the cloud's spacing, or one of a group of fewer than 5 points that nothing
             else comes that near, is a stray (a flying pixel, a segmentation leftover) and is
@@ -315,9 +320,10 @@ class PlanConfig:
             deeper than ``support_reject_depth_m`` below the plane are dropped (None: none is),
             the first ``candidates`` × ``num_grasps`` of the others kept, each lifted along the
             plane's normal until it clears the plane by 2 mm; and up to ``support_extra_rounds``
-            more rounds are drawn instead of ``extra_rounds``. The CVAE knows no table: of its
-            samples on objects standing in a stable pose, a few per cent keep the hand above the
-            table on tall ones and none on flat ones (docs/planner.md, "On a table"). Defaults
+            more rounds are drawn instead of ``extra_rounds``. The plain CVAE knows no table: of
+            its samples on objects standing in a stable pose, a few per cent keep the hand above
+            the table on tall ones and none on flat ones; the table-aware one (``support_prior``)
+            a quarter to a third (docs/planner.md, "On a table"; docs/prior.md). Defaults
             3 cm, 4 and 5: on the 65 validation objects on tables, 5 rounds instead of 2 held
             82.3 against 75.2 % of complete clouds' grasps and 66.5 against 57.7 % of single
             views', for 1.4 times the time per grasp; without the lift, keeping only candidates
@@ -356,7 +362,7 @@ class PlanConfig:
     learned_steps: int = 2
     refine_checkpoint: str | None = None
     prior_checkpoint: str | None = None
-    support_prior: bool = True
+    support_prior: bool = False
     support_prior_checkpoint: str | None = None
     stray_spacing_factor: float = 5.0
     support_reject_depth_m: float | None = 0.03

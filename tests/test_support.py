@@ -145,6 +145,27 @@ def test_the_shipped_table_aware_prior_draws_its_samples_above_the_table(allegro
     assert np.mean(near["told"]) >= 0.4 and np.mean(near["told"]) >= 3 * np.mean(near["plain"])
 
 
+def test_the_planner_draws_from_the_table_aware_prior_when_asked(box):
+    """``PlanConfig(support_prior=True)`` draws the candidates with the plane (``meta`` says so);
+    the default draws from the plain prior and screens; a plain checkpoint given as the
+    table-aware one is refused."""
+    from optigrasp import PlanConfig
+    from optigrasp.prior.checkpoint import shipped_checkpoint
+
+    mesh, _ = box
+    plane = table_under(mesh)
+    cloud = np.asarray(trimesh.sample.sample_surface(mesh, 2048, seed=1)[0])
+    plain = optigrasp.plan_grasp(cloud, num_grasps=1, refine="none", verify=None, seed=0, support_plane=plane)
+    told = optigrasp.plan_grasp(cloud, num_grasps=1, refine="none", verify=None, seed=0, support_plane=plane,
+                                config=PlanConfig(support_prior=True))
+    assert told.meta["support_prior"] and not plain.meta["support_prior"]
+    with pytest.raises(InvalidConfig, match="trained without a support plane"):
+        optigrasp.plan_grasp(cloud, num_grasps=1, refine="none", verify=None, support_plane=plane,
+                             config=PlanConfig(support_prior=True, support_prior_checkpoint=str(shipped_checkpoint("cvae", "allegro"))))
+    with pytest.raises(InvalidConfig, match="support_prior"):
+        PlanConfig(support_prior="yes")
+
+
 @pytest.mark.slow
 def test_plan_grasp_on_a_table_keeps_every_grasp_above_it(allegro, box, rng):
     mesh, obj = box
@@ -155,7 +176,7 @@ def test_plan_grasp_on_a_table_keeps_every_grasp_above_it(allegro, box, rng):
     grasps = optigrasp.plan_grasp(cloud, num_grasps=3, seed=0, support_plane=told.coefficients)
     assert (grasps.status == "verified").sum() >= 2
     assert told.motion_clearance(allegro, grasps).min() >= -0.001 - 1e-6
-    assert np.allclose(grasps.meta["support_plane"], told.coefficients) and grasps.meta["support_prior"]
+    assert np.allclose(grasps.meta["support_plane"], told.coefficients)
     verdict = optigrasp.judge(allegro, obj, grasps.transformed(np.linalg.inv(T)).subset(grasps.status == "verified"))
     assert verdict.success.mean() >= 0.5
 
