@@ -164,12 +164,11 @@ def main() -> int:
         obj = load_object(name)
         to_refine, refine_on = raw, obj
         if table is not None:
-            import dataclasses
+            from optigrasp.planner import SUPPORT_LIFT_CLEARANCE_M
 
-            clear = np.array([table.clearance(hand, raw.wrist_pos[k], raw.wrist_quat[k], raw.joints[k]) for k in range(len(raw))])
+            clear = table.grasp_clearances(hand, raw)
             table_clearance["raw"].extend(clear.tolist())
-            lift = np.maximum(0.0, 0.002 - clear)[:, None] * table.normal
-            to_refine = dataclasses.replace(raw, wrist_pos=raw.wrist_pos + lift, pregrasp_wrist_pos=raw.pregrasp_wrist_pos + lift)
+            to_refine = table.lifted(raw, clear, SUPPORT_LIFT_CLEARANCE_M)  # as the planner lifts its candidates
             refine_on = obj.with_support(table)
 
         def record(key, grasps, verdict, seconds, res=None, keep=None):

@@ -842,7 +842,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
                 model = GraspPrior.load(hand, config.support_prior_checkpoint)
                 if not model.reads_support:
                     raise InvalidConfig(f"support_prior_checkpoint {config.support_prior_checkpoint}: a prior trained without a support plane")
-            elif not model.reads_support and config.prior_checkpoint is None:
+            elif config.prior_checkpoint is None:
                 model = shipped_support_prior(hand) or model
 
     rejected = [0]  # candidates dropped for reaching below the support plane
@@ -859,14 +859,12 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
 
             drawn = sample_grasps(hand, geometry, n_candidates, config.sampling_attempts * int(num_grasps), seed=round_seed)[0]
         if screen and len(drawn):
-            clear = np.array([support.clearance(hand, drawn.wrist_pos[i], drawn.wrist_quat[i], drawn.joints[i]) for i in range(len(drawn))])
+            clear = support.grasp_clearances(hand, drawn)
             keep = np.flatnonzero(clear >= -config.support_reject_depth_m)[:n_candidates]  # in the order drawn
             rejected[0] += len(drawn) - len(keep)
-            # the prior knows no table: a kept candidate that reaches below it starts lifted
-            # clear of it along the plane's normal (the NLP's proximity term then holds it there)
-            lift = np.maximum(0.0, SUPPORT_LIFT_CLEARANCE_M - clear[keep])[:, None] * support.normal
-            drawn = drawn.subset(keep)
-            drawn = dataclasses.replace(drawn, wrist_pos=drawn.wrist_pos + lift, pregrasp_wrist_pos=drawn.pregrasp_wrist_pos + lift)
+            # a kept candidate that reaches below the table starts lifted clear of it along the
+            # plane's normal (the NLP's proximity term then holds it there)
+            drawn = support.lifted(drawn.subset(keep), clear[keep], SUPPORT_LIFT_CLEARANCE_M)
         return drawn
 
     candidates = draw(0)

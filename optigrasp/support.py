@@ -100,6 +100,16 @@ class SupportPlane:
         (negative: the hand reaches below it), m."""
         return float(self.geom_distances(hand.geoms, hand.geom_poses(wrist_pos, wrist_quat, joints)).min())
 
+    def grasp_clearances(self, hand, grasps) -> np.ndarray:
+        """(K,) :meth:`clearance` of each grasp of ``grasps`` (a GraspSet) at its grasp posture."""
+        return np.array([self.clearance(hand, grasps.wrist_pos[i], grasps.wrist_quat[i], grasps.joints[i]) for i in range(len(grasps))])
+
+    def lifted(self, grasps, clearances, to_m: float):
+        """``grasps`` with each one whose ``clearances`` (:meth:`grasp_clearances`) is below
+        ``to_m`` moved along the normal, wrist and pregrasp wrist, until it clears by ``to_m``."""
+        lift = np.maximum(0.0, to_m - np.asarray(clearances, dtype=float))[:, None] * self.normal
+        return dataclasses.replace(grasps, wrist_pos=grasps.wrist_pos + lift, pregrasp_wrist_pos=grasps.pregrasp_wrist_pos + lift)
+
     def motion_clearance(self, hand, grasps, steps: int = 10) -> np.ndarray:
         """(K,) smallest clearance of each grasp of ``grasps`` along the motion the judge plays:
         the pregrasp, ``steps`` postures to the grasp (wrist linearly and by slerp, joints

@@ -383,7 +383,8 @@ def grid_signed_distance(values: torch.Tensor, lo: torch.Tensor, hi: torch.Tenso
 
 def cvae_losses(hand_points: HandPoints, codec: GraspCodec, pred: torch.Tensor, target: torch.Tensor,
                 mu: torch.Tensor, logvar: torch.Tensor, cloud: torch.Tensor, normals: torch.Tensor,
-                sampled: torch.Tensor | None = None, signed_distance=None, condition: torch.Tensor | None = None) -> dict:
+                sampled: torch.Tensor | None = None, signed_distance=None, condition: torch.Tensor | None = None,
+                true_points: torch.Tensor | None = None) -> dict:
     """The named losses (see the module docstring) of predicted grasp vectors against the true ones.
 
     ``cloud``, ``normals``: (B, N, 3) the object's points and outward normals, canonical frame.
@@ -391,12 +392,15 @@ def cvae_losses(hand_points: HandPoints, codec: GraspCodec, pred: torch.Tensor, 
     ``sample_*`` terms are absent. ``signed_distance``: a function of hand points (B, Nh, 3)
     giving their signed distance to each object (B, Nh), for those terms. ``condition``: the
     (B, SUPPORT_SIZE) support planes the grasps were decoded with (``sample_support``).
+    ``true_points``: the true grasps' hand points (B, Nh, 3), when already computed.
     """
     t_p, R_p, thn_p, th_p = codec.decode(pred)
     t_g, R_g, thn_g, th_g = codec.decode(target)
     H_p = hand_points(t_p, R_p, th_p)
-    with torch.no_grad():
-        H_g = hand_points(t_g, R_g, th_g)
+    if true_points is None:
+        with torch.no_grad():
+            true_points = hand_points(t_g, R_g, th_g)
+    H_g = true_points
     out = {"kl": (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(-1)).mean()}
     out["hand"] = (H_p - H_g).norm(dim=-1).mean()
     out["joint"] = (thn_p - thn_g).abs().mean()

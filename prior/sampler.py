@@ -17,11 +17,10 @@ import functools
 import numpy as np
 import torch
 
-from optigrasp import assets
 from optigrasp.cloud import PointCloud, principal_frame
 from optigrasp.contacts import farthest_point_sampling
 from optigrasp.checks import check_count
-from optigrasp.errors import InvalidConfig
+from optigrasp.errors import InvalidCheckpoint, InvalidConfig
 from optigrasp.grasps import GraspSet
 from optigrasp.prior.checkpoint import load_checkpoint, shipped_checkpoint
 from optigrasp.prior.cvae import CVAEConfig, GraspCodec, GraspCVAE, grasp_codec, support_condition
@@ -124,6 +123,8 @@ def shipped_prior(hand) -> GraspPrior:
 def shipped_support_prior(hand) -> GraspPrior | None:
     """The shipped prior of ``hand`` that reads a support plane, loaded once per process; None
     when the hand ships none."""
-    if not assets.path("checkpoints", f"{KIND}_{hand.name}_{SUPPORT_VARIANT}.pt").is_file():
+    try:
+        shipped_checkpoint(KIND, hand.name, SUPPORT_VARIANT)
+    except InvalidCheckpoint:
         return None
     return _shipped(hand.name, str(hand.xml_path), True)

@@ -123,12 +123,14 @@ def grids_weighted(config: CVAEConfig) -> bool:
 
 
 def batch_conditions(model: GraspCVAE, hand_points: HandPoints, codec: GraspCodec, cloud, grasp, g: torch.Generator):
-    """The support planes of a batch (a model that reads them), else None."""
+    """(the support planes of a batch, the true grasps' hand points) for a model that reads
+    planes (the points go on to the losses), else (None, None)."""
     if not model.n_condition:
-        return None
+        return None, None
     with torch.no_grad():
         t, R, _, joints = codec.decode(grasp)
-        return support_conditions(cloud, hand_points(t, R, joints), hand_points.radius, g)
+        true_points = hand_points(t, R, joints)
+        return support_conditions(cloud, true_points, hand_points.radius, g), true_points
 
 
 def evaluate(model, hand_points, codec, ts: TrainingSet, config: CVAEConfig, seed: int, batch: int = 256, sdf: SDFGrids | None = None) -> dict:
@@ -144,9 +146,9 @@ def evaluate(model, hand_points, codec, ts: TrainingSet, config: CVAEConfig, see
             cloud, normals, grasp, obj, A = batch_tensors(ts, idx, codec, config.n_points, rng, -1.0, with_frames=True)
             noise = torch.randn(len(idx), config.latent, generator=g)
             prior_noise = torch.randn(len(idx), config.latent, generator=g)
-            cond = batch_conditions(model, hand_points, codec, cloud, grasp, g)
+            cond, true_points = batch_conditions(model, hand_points, codec, cloud, grasp, g)
             pred, mu, logvar, sampled = model(cloud, grasp, noise, prior_noise, cond)
-            losses = cvae_losses(hand_points, codec, pred, grasp, mu, logvar, cloud, normals, sampled, sdf_lookup(sdf, obj, A), cond)
+            losses = cvae_losses(hand_points, codec, pred, grasp, mu, logvar, cloud, normals, sampled, sdf_lookup(sdf, obj, A), cond, true_points)
             for n, v in losses.items():
                 sums[n] += float(v) * len(idx)
     model.train()
@@ -227,9 +229,9 @@ def train_cvae(hand, dataset_dir, out_dir, config: CVAEConfig | None = None, tra
             cloud, normals, grasp, obj, A = batch_tensors(train_set, idx, codec, config.n_points, rng, train.augment_rad, with_frames=True)
             noise = torch.randn(len(idx), config.latent, generator=g)
             prior_noise = torch.randn(len(idx), config.latent, generator=g) if with_samples else None
-            cond = batch_conditions(model, hand_points, codec, cloud, grasp, g)
+            cond, true_points = batch_conditions(model, hand_points, codec, cloud, grasp, g)
             pred, mu, logvar, sampled = model(cloud, grasp, noise, prior_noise, cond)
-            losses = cvae_losses(hand_points, codec, pred, grasp, mu, logvar, cloud, normals, sampled, sdf_lookup(train_sdf, obj, A), cond)
+            losses = cvae_losses(hand_points, codec, pred, grasp, mu, logvar, cloud, normals, sampled, sdf_lookup(train_sdf, obj, A), cond, true_points)
             loss = total_loss(losses, config, kl_scale)
             opt.zero_grad()
             loss.backward()

@@ -140,7 +140,7 @@ def test_the_shipped_table_aware_prior_draws_its_samples_above_the_table(allegro
         cloud = np.asarray(trimesh.sample.sample_surface(mesh, 2048, seed=0)[0]) @ T[:3, :3].T + T[:3, 3]
         plane = table.transformed(T)
         for key, g in (("told", told.sample(cloud, 32, seed=0, support_plane=plane)), ("plain", plain.sample(cloud, 32, seed=0))):
-            near[key].extend(plane.clearance(allegro, g.wrist_pos[k], g.wrist_quat[k], g.joints[k]) >= -0.01 for k in range(len(g)))
+            near[key].extend(plane.grasp_clearances(allegro, g) >= -0.01)
     # measured: 58.8 % against 6.9 % of the 160 samples within 1 cm (none on the flat blob_533 lying on its face)
     assert np.mean(near["told"]) >= 0.4 and np.mean(near["told"]) >= 3 * np.mean(near["plain"])
 
