@@ -353,18 +353,21 @@ def _cmd_plan(args) -> int:
 
     view = "partial" if args.partial else "complete" if args.complete else "auto"
     say = None if args.json else (lambda line: print(f"optigrasp plan: {line}", file=sys.stderr, flush=True))
-    grasps = plan_grasp(args.input, hand=args.hand, num_grasps=args.num, view=view, completion=args.completion, prior=args.prior,
+    cloud = args.input
+    if args.render:  # drawn on what the grasps were planned on (strays dropped, a single view completed): made once
+        from optigrasp.planner import planning_cloud
+
+        cloud = planning_cloud(args.input, view=view, completion=args.completion, seed=args.seed, progress=say, support_plane=args.support_plane)
+    grasps = plan_grasp(cloud, hand=args.hand, num_grasps=args.num, view=view, completion=args.completion, prior=args.prior,
                         refine=args.refine, verify=None if args.no_verify else "mujoco", seed=args.seed,
                         time_budget_s=args.time_budget, workers=args.workers, progress=say, support_plane=args.support_plane)
     src = pathlib.Path(args.input)
     path = grasps.save(args.out or src.with_name(f"{src.stem}.grasps.npz"))
-    if args.render and len(grasps):  # on what they were planned on: strays dropped, a single view completed
+    if args.render and len(grasps):
         from optigrasp.evaluation.render import render_grid, save_png
         from optigrasp.hands import load_hand
-        from optigrasp.planner import planning_cloud
 
-        obj = planning_cloud(args.input, view=view, completion=args.completion, seed=args.seed, support_plane=args.support_plane).geometry
-        save_png(render_grid(load_hand(args.hand), obj, grasps, 4, 2, 800, 600), args.render)
+        save_png(render_grid(load_hand(args.hand), cloud.geometry, grasps, 4, 2, 800, 600), args.render)
     meta = grasps.meta
     if args.json:
         print(json.dumps({"output": str(path), "status": grasps.status.tolist(), "score": grasps.score.tolist(),

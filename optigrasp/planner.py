@@ -29,7 +29,9 @@ The stages, each timed (``grasps.meta["seconds"]``):
 7. **verify**: each refined grasp replayed in MuJoCo against the cloud's geometry
    (``verify="mujoco"``, the fc protocol), or not (``verify=None``).
 
-Stages 1–4 are :func:`planning_cloud`: what the grasps are planned on.
+Stages 1–4 are :func:`planning_cloud`: what the grasps are planned on. Its result, given to
+:func:`plan_grasp` as the cloud, is planned on without running them again (e.g. to draw the
+grasps on what they were planned on).
 
 **A support plane** (``support_plane=(a, b, c, d)``, the table ``a x + b y + c z + d = 0`` under
 the object in the cloud's frame, (a, b, c) toward the object; :class:`~optigrasp.support.SupportPlane`):
@@ -695,6 +697,7 @@ class PlanningCloud:
     planned_on: np.ndarray  # the points the prior samples on (a completion carved and widened)
     geometry: object  # the ObjectGeometry refined and verified on
     seconds: dict  # per stage: input, view, completion, geometry
+    arguments: dict = dataclasses.field(default_factory=dict)  # view, completion, seed, config, support_plane as given
 
 
 def planning_cloud(cloud, *, view: str = "auto", completion: str = "learned", seed: int = 0, config: PlanConfig | None = None,
@@ -769,7 +772,28 @@ def planning_cloud(cloud, *, view: str = "auto", completion: str = "learned", se
     geometry = ObjectGeometry.from_cloud(solid, config=config.cloud_geometry_config()).with_support(support)
     lap("geometry", t0)
     say(f"geometry: {len(geometry.pieces)} convex pieces")
-    return PlanningCloud(points, n_stray, view_info, guessed, planned_on, geometry, seconds)
+    arguments = {"view": view, "completion": completion, "seed": seed, "config": config, "support_plane": support}
+    return PlanningCloud(points, n_stray, view_info, guessed, planned_on, geometry, seconds, arguments)
+
+
+def _reuse(made: PlanningCloud, view: str, completion: str, config, support_plane) -> PlanConfig:
+    """The PlanConfig to plan ``made`` with: its own. Arguments of :func:`plan_grasp` that decide
+    the stages before the prior must be left out or equal the ones ``made`` was made with."""
+    from optigrasp.support import support_plane_of
+
+    asked = made.arguments
+    if not asked:
+        raise InvalidConfig("a PlanningCloud to plan on comes from planning_cloud()")
+    given = {"view": (view, "auto"), "completion": (completion, "learned")}
+    for name, (value, default) in given.items():
+        if value != default and value != asked[name]:
+            raise InvalidConfig(f"{name}={value!r}: the PlanningCloud was made with {name}={asked[name]!r} (leave it out, or make it again)")
+    if config is not None and config != asked["config"]:
+        raise InvalidConfig("config differs from the one the PlanningCloud was made with (leave it out, or make it again)")
+    plane = support_plane_of(support_plane)
+    if plane is not None and (asked["support_plane"] is None or not np.allclose(plane.coefficients, asked["support_plane"].coefficients)):
+        raise InvalidConfig("support_plane differs from the one the PlanningCloud was made with (leave it out, or make it again)")
+    return asked["config"]
 
 
 def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto", completion: str = "learned", prior: str = "cvae",
@@ -779,7 +803,9 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
 
     Args:
         cloud: (N, 3) points in metres, a :class:`PointCloud`, or a file (.npy, .ply, .pcd, .xyz;
-            a mesh file gives surface samples).
+            a mesh file gives surface samples); or a :class:`PlanningCloud` from
+            :func:`planning_cloud`, planned on as it was made (``view``, ``completion``,
+            ``config`` and ``support_plane`` left out or the same; ``seed`` seeds the stages after it).
         hand: a hand name or a HandModel.
         num_grasps: how many grasps to return (fewer if fewer distinct ones were found).
         view: ``auto`` (decide), ``partial`` (a single view, in its camera frame: z away from the
@@ -803,10 +829,11 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         refinement, for the hand).
     """
     t_start = time.perf_counter()
-    config = config or PlanConfig()
     check_count("num_grasps", num_grasps)
     _choice("view", view, VIEWS)
     _choice("completion", completion, COMPLETIONS)
+    reused = isinstance(cloud, PlanningCloud)
+    config = _reuse(cloud, view, completion, config, support_plane) if reused else config or PlanConfig()
     _choice("prior", prior, PRIORS)
     _choice("refine", refine, REFINERS)
     _choice("verify", verify, ("mujoco", None))
@@ -824,8 +851,13 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     t0 = time.perf_counter()
     hand = load_hand(hand) if isinstance(hand, str) else hand
     lap("input", t0)
-    made = planning_cloud(cloud, view=view, completion=completion, seed=seed, config=config, progress=say, support_plane=support_plane)
-    for stage, took in made.seconds.items():
+    if reused:  # its stages' seconds count as spent, toward the budget and the total
+        made = cloud
+        view, completion = made.arguments["view"], made.arguments["completion"]
+        t_start -= sum(made.seconds.values())
+    else:
+        made = planning_cloud(cloud, view=view, completion=completion, seed=seed, config=config, progress=say, support_plane=support_plane)
+    for stage, took in made.seconds.items():  # a reused PlanningCloud: the seconds it took then
         seconds[stage] = seconds.get(stage, 0.0) + took
     points, guessed, planned_on, geometry = made.points, made.guessed, made.planned_on, made.geometry
     support = geometry.support
@@ -906,7 +938,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
             for roll in config.partial_verify_rolls_deg if completion == "learned" else ():
                 R = rotvec_to_matrix(np.array([0.0, 0.0, np.radians(roll)]))  # about the viewing axis, z
                 network = load_completion(config.completion_checkpoint)  # loaded once per process
-                others.append(_carved_and_widened(complete_view(points @ R.T, completion, seed=seed, model=network) @ R, points, config))
+                others.append(_carved_and_widened(complete_view(points @ R.T, completion, seed=made.arguments["seed"], model=network) @ R, points, config))
             if support is not None:
                 others = [above_support(o, support) for o in others]
             also = [Judge(hand, ObjectGeometry.from_cloud(o, config=config.cloud_geometry_config()), config.verification_judge_config(partial=True, other=True)) for o in others]

@@ -429,7 +429,7 @@ def test_stray_points_are_dropped_before_planning(box_cloud, rng):
     from tests.fixtures import far_from
 
     stray = far_from(box_cloud, 0.015, rng)  # 1.5 cm or more off the box: the plan is the plan of the box's own points
-    kwargs = dict(num_grasps=2, verify=None, seed=3)
+    kwargs = dict(num_grasps=2, verify=None, seed=0)  # the seed completed was made with
     clean = optigrasp.plan_grasp(box_cloud, **kwargs)
     dirty = optigrasp.plan_grasp(np.concatenate([box_cloud, stray]), **kwargs)
     assert clean.meta["stray_points_dropped"] == 0 and dirty.meta["stray_points_dropped"] == 20
@@ -450,8 +450,8 @@ def test_stray_points_are_dropped_before_planning(box_cloud, rng):
 
 def test_planning_cloud_is_what_the_plan_is_made_on(box_cloud, rng, tmp_path):
     """``planning_cloud``: the stages before the prior, as ``plan_grasp`` runs them (strays
-    dropped, a single view completed behind what the camera saw); ``plan --render`` draws the
-    grasps on it."""
+    dropped, a single view completed behind what the camera saw), and planned on by
+    ``plan_grasp`` without running them again; ``plan --render`` draws the grasps on it."""
     from optigrasp.objects import object_path
     from optigrasp.planner import planning_cloud
     from optigrasp.views import partial_view
@@ -471,6 +471,20 @@ def test_planning_cloud_is_what_the_plan_is_made_on(box_cloud, rng, tmp_path):
     assert depth(completed.planned_on) > depth(view.points) + 0.01
     with pytest.raises(InvalidConfig, match="completion"):
         planning_cloud(view.points, completion="guess")
+
+    # planned on as made: the grasps plan_grasp gives the view itself; the stages' arguments may
+    # be left out or repeated, not changed
+    kwargs = dict(num_grasps=2, verify=None, seed=0)  # the seed completed was made with
+    direct = optigrasp.plan_grasp(view.points, **kwargs)
+    again = optigrasp.plan_grasp(completed, **kwargs)
+    np.testing.assert_array_equal(again.joints, direct.joints)
+    np.testing.assert_array_equal(again.wrist_pos, direct.wrist_pos)
+    assert again.meta["view"] == direct.meta["view"] and "completion" in again.meta["seconds"]
+    optigrasp.plan_grasp(completed, completion="learned", config=optigrasp.PlanConfig(), **kwargs)
+    for changed, match in ((dict(view="complete"), "view='complete'.*made with view='auto'"), (dict(completion="mirror"), "completion"),
+                           (dict(config=optigrasp.PlanConfig(candidates=2)), "config differs"), (dict(support_plane=(0, 0, 1, 1)), "support_plane differs")):
+        with pytest.raises(InvalidConfig, match=match):
+            optigrasp.plan_grasp(completed, **changed, **kwargs)
 
     np.save(tmp_path / "view.npy", view.points)
     r = run("plan", str(tmp_path / "view.npy"), "--num", "1", "--no-verify", "--render", str(tmp_path / "p.png"), "--json")
