@@ -129,8 +129,10 @@ class RefineConfig:
     that grip balances better without leaving the hand deeper in itself.
 
     Retry: a grasp that does not end ``ok`` with a relative residual below ``retry_residual``
-    (0: never) is refined once more from the prior (solve, retreat, repair, as the first time)
-    with ``lambda_opposition`` = the first of ``retry_oppositions``, and the retry is kept if it
+    (0: never) is refined once more (solve, retreat, repair, as the first time; the proximity
+    term still to the prior) with ``lambda_opposition`` = the first of ``retry_oppositions``,
+    starting from the grasp kept so far when that ended ``ok`` (``retry_start`` ``"kept"``; else,
+    or with ``"prior"``, from the prior), and the retry is kept if it
     ends ``ok`` and its grip balances better (or the grasp kept so far did not end ``ok``); while
     the grasp kept still does not balance below ``retry_residual``, the next weight is tried the
     same way. Other weights settle on other contacts from the same start, and the attempt that
@@ -138,7 +140,9 @@ class RefineConfig:
     grasps per seed, judged on the true mesh), refined grasps under a residual of 0.05 passed
     the judge 86–91 % of the time, those of 0.2 and more 7–10 %; with the retries 81.3 / 76.3 /
     75.8 % of the refined grasps passed at seeds 0 / 1 / 2 against 75.4 / 66.0 / 66.7 % without,
-    for about 1.9× the IPOPT iterations (bench_prior.py, docs/refinement.md). A weight equal to
+    for about 1.9× the IPOPT iterations (bench_prior.py, docs/refinement.md), each retry
+    starting from the prior; from the grasp kept, 84.0 / 77.7 / 76.2 % for 13–16 % fewer IPOPT
+    iterations (62.6 / 80.1 / 86.8 per refined grasp against 74.1 / 91.7 / 98.7). A weight equal to
     ``lambda_opposition`` is skipped (the same solve); () turns the retries off as 0 does.
     """
 
@@ -188,6 +192,7 @@ class RefineConfig:
     repair_max_outer_recovery: int = 12
     retry_residual: float = 0.05
     retry_oppositions: tuple[float, ...] = (30.0, 100.0)
+    retry_start: str = "kept"
     pregrasp_tries: tuple[tuple[float, float], ...] = ((0.05, 0.0), (0.05, 0.005), (0.1, 0.01), (0.2, 0.02), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
     pregrasp_path_checks: int = 3
     # a grasp the first solve leaves in the object is solved once more from the first of these
@@ -231,6 +236,8 @@ class RefineConfig:
         object.__setattr__(self, "retry_oppositions", tuple(float(v) for v in self.retry_oppositions))
         if any(not v >= 0 for v in self.retry_oppositions):
             raise InvalidConfig(f"retry_oppositions must be opposition weights >= 0; got {self.retry_oppositions}")
+        if self.retry_start not in ("prior", "kept"):
+            raise InvalidConfig(f"retry_start must be 'prior' or 'kept'; got {self.retry_start!r}")
         if any(len(kv) != 2 or min(kv) < 0 for kv in self.retreat_tries):
             raise InvalidConfig("retreat_tries must be (opening rad, back-off m) pairs, both >= 0 (or empty: no retreat)")
         for name in ("contact_threshold_m", "proximity_scale_m", "proximity_scale_rad", "touch_scale_m", "epsilon_m",

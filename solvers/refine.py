@@ -161,7 +161,8 @@ class Refiner:
         for weight in self._retry_weights():
             if best["status"] == "ok" and best["grip_residual"] < cfg.retry_residual:
                 break
-            again = self._attempt(*self._retry_problem(weight), prior, before)
+            start = (best["state"], best["after"]) if cfg.retry_start == "kept" and best["status"] == "ok" else None
+            again = self._attempt(*self._retry_problem(weight), prior, before, start)
             better = again["status"] == "ok" and (best["status"] != "ok" or _balances_better(again, best))
             best = _with_effort(again if better else best, best, again)
         best = self._synchronize(best)
@@ -184,12 +185,13 @@ class Refiner:
             self._retry[weight] = (problem, Linearizer(problem, self.obj, share=self.linearizer))
         return self._retry[weight]
 
-    def _attempt(self, problem, lin, prior: GraspState, before) -> dict:
-        """One refinement of ``prior`` on ``problem``: the solve, the retreat when it ends in the
-        object, the repair when its grip does not balance (synchronization and pregrasp follow
-        for the attempt kept)."""
+    def _attempt(self, problem, lin, prior: GraspState, before, start=None) -> dict:
+        """One refinement of ``prior`` on ``problem`` (from ``start``, a state and its exact
+        check, else from the prior): the solve, the retreat when it ends in the object, the
+        repair when its grip does not balance (synchronization and pregrasp follow for the
+        attempt kept)."""
         cfg = self.config
-        best = self._finish(self._solve(problem, lin, prior, prior, before), before)
+        best = self._finish(self._solve(problem, lin, prior, *(start or (prior, before))), before)
         if best["status"] == "penetration" and cfg.retreat_tries:
             best = self._retreat(prior, before, best, problem, lin)
         if cfg.squeeze == "balanced" and cfg.repair_residual > 0 and best["status"] == "ok" and not best["grip_residual"] < cfg.repair_residual:
@@ -591,7 +593,7 @@ def _cached_problem(hand_name: str, xml_path: str, config: RefineConfig) -> Refi
 # only in these share one problem (tests/test_solvers.py checks the list against the sources):
 # building one takes about a second even when its compiled functions are on disk.
 RUNTIME_FIELDS = ("max_outer", "max_outer_recovery", "pregrasp_path_checks", "pregrasp_tries", "repair_lambda_wrench", "repair_max_outer",
-                  "repair_max_outer_recovery", "repair_residual", "retreat_tries", "retry_oppositions", "retry_residual", "squeeze", "squeeze_cone_edges", "squeeze_contact_gap_m",
+                  "repair_max_outer_recovery", "repair_residual", "retreat_tries", "retry_oppositions", "retry_residual", "retry_start", "squeeze", "squeeze_cone_edges", "squeeze_contact_gap_m",
                   "squeeze_force_n", "squeeze_friction", "squeeze_kp", "squeeze_regularization", "squeeze_search_rad", "squeeze_search_steps",
                   "squeeze_sync_ratio", "squeeze_touch_m", "step_tolerance")
 

@@ -154,10 +154,11 @@ def test_repair_solve_never_leaves_a_worse_grip():
 
 def test_a_grasp_whose_grip_does_not_balance_is_refined_again():
     """``retry_residual``: a grasp that does not end ok with its grip balanced below it is refined
-    once more from the prior with each of ``retry_oppositions`` in turn, while the grasp kept still
-    does not; a retry is kept when it ends ok and balances better (or the grasp kept did not end
-    ok), and every attempt's effort counts. A grasp that balances is left as it is; the main
-    weight is never retried, and ``retry_residual`` 0 retries nothing."""
+    once more with each of ``retry_oppositions`` in turn, while the grasp kept still does not; a
+    retry is kept when it ends ok and balances better (or the grasp kept did not end ok), and
+    every attempt's effort counts. A grasp that balances is left as it is; the main weight is
+    never retried, and ``retry_residual`` 0 retries nothing. Replayed here with each retry from
+    the prior (``retry_start="prior"``); the default starts it from the grasp kept (next test)."""
     import dataclasses
     import pathlib
 
@@ -171,7 +172,7 @@ def test_a_grasp_whose_grip_does_not_balance_is_refined_again():
     name = ds.objects[0]
     grasps = ds.load_shard(name, ds.shard_indices(name)[0]).grasps
     obj = load_object(name)
-    cfg = RefineConfig()
+    cfg = RefineConfig(retry_start="prior")
     weights = cfg.retry_oppositions
     assert cfg.retry_residual > 0 and len(weights) >= 2 and cfg.lambda_opposition not in weights
     first = Refiner(hand, obj, dataclasses.replace(cfg, retry_residual=0.0))  # the first attempt alone
@@ -198,9 +199,55 @@ def test_a_grasp_whose_grip_does_not_balance_is_refined_again():
         if {"balanced", "kept"} <= seen:
             break
     assert {"balanced", "kept"} <= seen, seen
-    for bad in (dict(retry_residual=-0.1), dict(retry_oppositions=(30.0, -1.0))):
+    for bad in (dict(retry_residual=-0.1), dict(retry_oppositions=(30.0, -1.0)), dict(retry_start="best")):
         with pytest.raises(InvalidConfig, match="retry"):
             RefineConfig(**bad)
+
+
+def test_a_retry_starts_from_the_grasp_kept():
+    """``retry_start="kept"`` (the default): a retry starts where the grasp kept so far ended
+    when that ended ok (with its exact check), from the prior when it did not; ``"prior"``
+    starts every retry from the prior. The proximity term stays the prior's either way."""
+    import pathlib
+
+    from optigrasp.dataset import GraspDataset
+    from optigrasp.objects import load_object
+    from optigrasp.solvers.refine import Refiner
+
+    assert RefineConfig().retry_start == "kept"
+    ds = GraspDataset(pathlib.Path(__file__).resolve().parents[1] / "assets" / "benchmarks" / "allegro_validation_grasps")
+    hand = load_hand(ds.hand)
+    name = ds.objects[0]
+    grasps = ds.load_shard(name, ds.shard_indices(name)[0]).grasps
+    obj = load_object(name)
+    checked = set()
+    for kind in ("kept", "prior"):
+        ref = Refiner(hand, obj, RefineConfig(retry_start=kind))
+        calls = []
+        attempt = ref._attempt
+
+        def recorded(problem, lin, prior, before, start=None, _attempt=attempt):
+            out = _attempt(problem, lin, prior, before, start)
+            calls.append((prior, start, out))
+            return out
+
+        ref._attempt = recorded
+        for i in range(len(grasps)):
+            calls.clear()
+            ref.refine_one(grasps.wrist_pos[i] + [0.0, 0.0, 0.01], grasps.wrist_quat[i], grasps.joints[i])
+            if len(calls) < 2:
+                continue  # balanced at the first attempt: no retry
+            (prior, start, first), (prior2, retry_start, _) = calls[0], calls[1]
+            assert start is None and prior2 is prior
+            if kind == "kept" and first["status"] == "ok":
+                assert retry_start[0] is first["state"] and retry_start[1] is first["after"]
+                checked.add(kind)
+                break
+            if kind == "prior":
+                assert retry_start is None
+                checked.add(kind)
+                break
+    assert checked == {"kept", "prior"}, checked
 
 
 def test_refined_grasps_are_ranked_by_how_well_their_grip_balances():
