@@ -117,10 +117,12 @@ def self_collision_pairs(hand) -> list[tuple[int, int]]:
 class Linearizer:
     """Computes the parameter vector of a RefineProblem at a grasp, for one object."""
 
-    def __init__(self, problem, obj, share: "Linearizer | None" = None):
-        """``share``: a linearizer of another problem of the same hand on the same object, whose
-        geometry memo (kinematics and surface queries, see :meth:`_at`) this one shares: a
-        repair starts where the main solve's exact check left its grasp."""
+    def __init__(self, problem, obj, share: "Linearizer | None" = None, opposition: float | None = None):
+        """``share``: a linearizer of the same hand on the same object (of this problem or
+        another), whose geometry memo (kinematics and surface queries, see :meth:`_at`) this one
+        shares: a repair or a retry starts where the main solve's exact check left its grasp.
+        ``opposition``: the weight of the problem's opposition term (a parameter of the problem;
+        None: ``problem.config.lambda_opposition``)."""
         # the same hand model, loaded once or twice (the refiner's cached problems load their own)
         same_hand = share is not None and (share.hand is problem.hand or (share.hand.name, str(share.hand.xml_path)) == (problem.hand.name, str(problem.hand.xml_path)))
         if share is not None and (not same_hand or share.obj is not obj):
@@ -129,6 +131,7 @@ class Linearizer:
         hand = problem.hand
         self.hand = hand
         self.config = problem.config
+        self.opposition = float(problem.config.lambda_opposition if opposition is None else opposition)
         self.reach = np.array([float(np.max(np.linalg.norm(g.key_points, axis=1)) + g.radius) for g in hand.geoms])
         self.pairs = self_collision_pairs(hand)
         self._pair_index = np.array(self.pairs, dtype=int).reshape(-1, 2).T
@@ -360,7 +363,7 @@ class Linearizer:
         S = pr.n_self
         values = {
             "finger_select": sel, "finger_normal": fnorm, "finger_t1": t1, "finger_t2": t2, "finger_active": active,
-            "torque_radius": max(radius, 0.01),
+            "torque_radius": max(radius, 0.01), "opposition_weight": self.opposition,
             "t0": prior.t0, "R0": prior.R0, "theta0": prior.theta,
             "surface_point": query.nearest, "surface_normal": query.normal, "touch_weight": touch,
             "object_center": self.center,

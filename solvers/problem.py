@@ -134,7 +134,7 @@ class RefineProblem:
                 ("self_body_a", (S, nb)), ("self_point_a", (S, 3)), ("self_body_b", (S, nb)), ("self_point_b", (S, 3)),
                 ("self_normal", (S, 3)), ("self_active", (S,)),
                 ("finger_select", (F, N)), ("finger_normal", (F, 3)), ("finger_t1", (F, 3)), ("finger_t2", (F, 3)),
-                ("finger_active", (F,)), ("torque_radius", (1,)),
+                ("finger_active", (F,)), ("torque_radius", (1,)), ("opposition_weight", (1,)),
             ]
         )
         self.nx = 6 + n + N + C + S + W
@@ -198,6 +198,8 @@ class RefineProblem:
                 wk = sum(tw[int(i)] for i in idx)
                 rk = weighted_point(tw, idx) - wk * oc
                 balance += wk * rk / ca.sqrt(ca.sumsqr(rk) + 1e-6)
+        # its weight is a parameter (the linearizer's ``opposition``), not RefineConfig.lambda_opposition:
+        # the refinement's retries at other weights solve the same compiled problem
         opposition = ca.sumsqr(balance)
         # wrench: each active finger pushes at its touch point with f_min along the inward
         # normal plus a tangential force in its friction cone (bounds on α, β); the net force
@@ -217,7 +219,7 @@ class RefineProblem:
             net_tau += ca.cross(pk - oc, fk)
         wrench = (ca.sumsqr(net_f) + ca.sumsqr(net_tau) / P["torque_radius"] ** 2) / cfg.wrench_force_n**2
         f = (cfg.lambda_ce * energy + cfg.lambda_touch * touch + cfg.lambda_d * proximity + cfg.lambda_slack * slack
-             + cfg.lambda_opposition * opposition + cfg.lambda_wrench * wrench)
+             + P["opposition_weight"][0] * opposition + cfg.lambda_wrench * wrench)
 
         # constraints: contact-energy slacks, penetration planes, self collision, couplings
         g_ce = s_ce - d  # >= -T

@@ -126,9 +126,9 @@ class Refiner:
         self.hand, self.obj = hand, obj
         self.config = config or (problem.config if problem is not None else RefineConfig.for_hand(hand))
         self.problem = problem if problem is not None else _problem(hand, self.config)
-        self.linearizer = Linearizer(self.problem, obj)
+        self.linearizer = Linearizer(self.problem, obj, opposition=self.config.lambda_opposition)
         self._repair = None  # (problem, linearizer) of the repair solve
-        self._retry = {}  # opposition weight: (problem, linearizer) of a retry (``config.retry_residual``)
+        self._retry = {}  # opposition weight: (problem, linearizer) of a retry (``config.retry_residual``): the main problem
         if self.config.squeeze == "balanced" and self.config.repair_residual > 0:
             self._repair_problem()  # built now, so that no grasp's time includes it
         for weight in self._retry_weights():
@@ -179,10 +179,9 @@ class Refiner:
         return tuple(w for w in dict.fromkeys(cfg.retry_oppositions) if w != cfg.lambda_opposition)
 
     def _retry_problem(self, weight: float):
-        """(problem, linearizer) of a retry: the main problem with ``lambda_opposition`` = ``weight``."""
+        """(problem, linearizer) of a retry: the main problem, linearized with ``lambda_opposition`` = ``weight``."""
         if weight not in self._retry:
-            problem = _problem(self.hand, dataclasses.replace(self.config, lambda_opposition=weight))
-            self._retry[weight] = (problem, Linearizer(problem, self.obj, share=self.linearizer))
+            self._retry[weight] = (self.problem, Linearizer(self.problem, self.obj, share=self.linearizer, opposition=weight))
         return self._retry[weight]
 
     def _attempt(self, problem, lin, prior: GraspState, before, start=None) -> dict:
@@ -226,9 +225,8 @@ class Refiner:
 
     def _repair_problem(self):
         if self._repair is None:
-            cfg = dataclasses.replace(self.config, lambda_wrench=self.config.repair_lambda_wrench, lambda_opposition=0.0)
-            problem = _problem(self.hand, cfg)
-            self._repair = (problem, Linearizer(problem, self.obj, share=self.linearizer))
+            problem = _problem(self.hand, dataclasses.replace(self.config, lambda_wrench=self.config.repair_lambda_wrench))
+            self._repair = (problem, Linearizer(problem, self.obj, share=self.linearizer, opposition=0.0))
         return self._repair
 
     def _solve(self, pr, lin, prior: GraspState, start: GraspState, start_check, max_outer: int | None = None,
@@ -598,11 +596,17 @@ RUNTIME_FIELDS = ("max_outer", "max_outer_recovery", "pregrasp_path_checks", "pr
                   "squeeze_sync_ratio", "squeeze_touch_m", "step_tolerance")
 
 
+# RefineConfig fields that are parameters of the problem, set by each linearizer (Linearizer's
+# ``opposition``): the retries' opposition weights solve the main problem, compiled once.
+PARAMETER_FIELDS = ("lambda_opposition",)
+
+
 def _problem(hand, config: RefineConfig) -> RefineProblem:
     """The cached problem of ``hand`` for ``config`` (its config: ``config`` with the
-    :data:`RUNTIME_FIELDS` at their defaults)."""
+    :data:`RUNTIME_FIELDS` and :data:`PARAMETER_FIELDS` at their defaults; a linearizer of it
+    is given the parameter fields' values)."""
     default = RefineConfig()
-    shared = dataclasses.replace(config, **{name: getattr(default, name) for name in RUNTIME_FIELDS})
+    shared = dataclasses.replace(config, **{name: getattr(default, name) for name in RUNTIME_FIELDS + PARAMETER_FIELDS})
     return _cached_problem(hand.name, str(hand.xml_path), shared)
 
 

@@ -84,6 +84,24 @@ def test_term_jacobians_match_finite_differences(allegro_problem, linearized, te
     np.testing.assert_allclose(J, J_fd, atol=1e-5 * scale, rtol=1e-5)
 
 
+def test_the_opposition_weight_is_a_parameter_of_the_problem(allegro_problem, linearized, box):
+    """The objective holds ``lambda_opposition`` × the opposition term with the weight read from
+    the parameter vector, which the linearizer fills with its ``opposition`` (by default the
+    problem config's ``lambda_opposition``): a retry at another weight solves the same problem."""
+    ref, state, p, x = linearized
+    pr = allegro_problem
+    assert ref.linearizer.opposition == pr.config.lambda_opposition
+    P = pr.layout.unpack(p)
+    assert P["opposition_weight"][0] == pr.config.lambda_opposition
+    objective = lambda w: float(pr.terms["objective"](x, pr.layout.pack({**P, "opposition_weight": w})))  # noqa: E731
+    opposition = float(pr.terms["opposition"](x, p))
+    assert opposition > 0
+    assert objective(30.0) - objective(0.0) == pytest.approx(30.0 * opposition, rel=1e-9)
+    stronger = Linearizer(pr, box, share=ref.linearizer, opposition=30.0).parameters(state, state)
+    assert pr.layout.unpack(stronger)["opposition_weight"][0] == 30.0
+    np.testing.assert_array_equal(np.delete(stronger, pr.layout.blocks["opposition_weight"][0]), np.delete(p, pr.layout.blocks["opposition_weight"][0]))
+
+
 def test_wrench_term_is_the_net_wrench_of_the_finger_forces(allegro_problem, linearized):
     ref, state, p, x = linearized
     hand = allegro_problem.hand
@@ -307,7 +325,8 @@ def test_the_repair_linearizes_from_the_main_solves_geometry(allegro_problem, bo
     ref.linearizer.exact_check(state.wrist_pos, state.wrist_quat, state.theta)
     assert shared._memo is ref.linearizer._memo
     p = shared.parameters(state, state)
-    np.testing.assert_array_equal(p, Linearizer(problem, box).parameters(state, state))
+    assert shared.opposition == 0.0  # the repair solves without the opposition term
+    np.testing.assert_array_equal(p, Linearizer(problem, box, opposition=0.0).parameters(state, state))
     other = ObjectGeometry.from_mesh(trimesh.creation.box([0.05, 0.05, 0.05]), name="box5")
     with pytest.raises(InvalidConfig, match="same hand and object"):
         Linearizer(problem, other, share=ref.linearizer)
@@ -807,7 +826,8 @@ def test_a_refinement_without_config_runs_the_hand_defaults():
 def test_configurations_that_differ_only_at_run_time_share_one_problem(box):
     """The fields of RUNTIME_FIELDS are read by the Refiner alone (never by the problem or its
     linearization, checked in their sources), so Refiners that differ only in them share the
-    cached problem; any other field gets a problem of its own."""
+    cached problem; so do those that differ in PARAMETER_FIELDS (the opposition weight, a
+    parameter of the problem); any other field gets a problem of its own."""
     import inspect
     import re
 
@@ -824,6 +844,12 @@ def test_configurations_that_differ_only_at_run_time_share_one_problem(box):
     other = dataclasses.replace(base, repair_residual=0.0, squeeze_force_n=8.0, max_outer=base.max_outer + 1)
     a, b = Refiner(hand, box, base), Refiner(hand, box, other)
     assert a.problem is b.problem and b.config is other
+    # the opposition weight is the problem's parameter (never read by the problem itself): the
+    # retries and another weight share it too, each with its own linearizer
+    assert not re.search(r"\b(cfg|config)\.(" + "|".join(refine_module.PARAMETER_FIELDS) + r")\b", inspect.getsource(problem))
+    stronger = Refiner(hand, box, dataclasses.replace(base, lambda_opposition=30.0))
+    assert stronger.problem is a.problem and stronger.linearizer.opposition == 30.0 and a.linearizer.opposition == base.lambda_opposition
+    assert a._retry and all(pr is a.problem and lin.opposition == w for w, (pr, lin) in a._retry.items())
     assert Refiner(hand, box, dataclasses.replace(base, grasp_clearance_m=0.0015)).problem is not a.problem
 
 
