@@ -142,7 +142,8 @@ class RefineConfig:
     75.8 % of the refined grasps passed at seeds 0 / 1 / 2 against 75.4 / 66.0 / 66.7 % without,
     for about 1.9× the IPOPT iterations (bench_prior.py, docs/refinement.md), each retry
     starting from the prior; from the grasp kept, 84.0 / 77.7 / 76.2 % for 13–16 % fewer IPOPT
-    iterations (62.6 / 80.1 / 86.8 per refined grasp against 74.1 / 91.7 / 98.7). A weight equal to
+    iterations (62.6 / 80.1 / 86.8 per refined grasp against 74.1 / 91.7 / 98.7); with a third
+    retry at 300, 84.6 / 80.6 / 76.3 % (68.3 / 88.4 / 95.6 iterations). A weight equal to
     ``lambda_opposition`` is skipped (the same solve); () turns the retries off as 0 does.
     """
 
@@ -191,7 +192,7 @@ class RefineConfig:
     repair_max_outer: int = 1
     repair_max_outer_recovery: int = 12
     retry_residual: float = 0.05
-    retry_oppositions: tuple[float, ...] = (30.0, 100.0)
+    retry_oppositions: tuple[float, ...] = (30.0, 100.0, 300.0)
     retry_start: str = "kept"
     pregrasp_tries: tuple[tuple[float, float], ...] = ((0.05, 0.0), (0.05, 0.005), (0.1, 0.01), (0.2, 0.02), (0.3, 0.02), (0.5, 0.04), (0.8, 0.06), (1.2, 0.10))
     pregrasp_path_checks: int = 3
