@@ -137,10 +137,12 @@ class PlanConfig:
             / 2 against 94.2 / 88.5 / 88.8 % without them (718 against 706 of 780 grasps), for
             1.92–2.68 candidates per grasp against 2.75–3.52.
         partial_refine_fields: RefineConfig fields over ``refine_fields`` for a completed single
-            view whose grasps are verified. Default: no retry (``retry_residual`` 0): with it
-            single views of the 65 validation objects held 80.0 / 78.5 % at seeds 0 / 1 against
-            80.0 / 78.8 % without, and on the 17 objects of the benchmark's table 83.8 against
-            86.8 % for 46 % more IPOPT iterations per returned grasp (docs/planner.md).
+            view whose grasps are verified. Default: none (the refinement's retries, each from
+            the grasp kept): single views of the 65 validation objects held 82.7 / 83.5 / 83.8 %
+            at seeds 0 / 1 / 2 against 78.5 / 84.6 / 78.1 % with ``(("retry_residual", 0.0),)``
+            (the default before the retries started from the grasp kept, when they gained
+            nothing there), for 19 % fewer candidates and 36 % more IPOPT iterations per
+            returned grasp, about a fifth more seconds (docs/planner.md).
         partial_clearance_m: ``grasp_clearance_m`` for a completed single view. Default 1.5 mm
             (the completion's error, ~3 mm Chamfer, already keeps many hidden-side contacts off the
             true surface, and a wide clearance adds to it; complete clouds take the same 1.5 mm). With
@@ -339,7 +341,7 @@ class PlanConfig:
     duplicate_deg: float = 15.0
     refine_fields: tuple = (("grasp_clearance_m", 0.0015), ("squeeze_force_n", 8.0))
     complete_refine_fields: tuple = (("repair_residual", 0.0),)
-    partial_refine_fields: tuple = (("retry_residual", 0.0),)
+    partial_refine_fields: tuple = ()
     partial_clearance_m: float = 0.0015
     completion_margin_m: float = 0.0015
     completion_margin_reach_m: float = 0.02

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -225,7 +226,8 @@ def test_more_candidates_are_drawn_while_too_few_are_verified(box_cloud):
 def test_a_verified_complete_cloud_is_refined_without_the_repair(box_cloud, monkeypatch):
     """``complete_refine_fields`` (no repair solve) reaches the NLP of a verified complete cloud,
     and only there: an unverified plan and a single view keep the hand's repair;
-    ``partial_refine_fields`` (no retry) that of a verified single view, and only there."""
+    ``partial_refine_fields`` (by default none: a single view keeps the retries) that of a
+    verified single view, and only there."""
     from optigrasp.objects import object_path
     from optigrasp.solvers import refine as refine_module
     from optigrasp.solvers.config import RefineConfig
@@ -249,11 +251,13 @@ def test_a_verified_complete_cloud_is_refined_without_the_repair(box_cloud, monk
     retry_default = RefineConfig.for_hand(optigrasp.load_hand("allegro")).retry_residual
     assert retry_default > 0 and seen[-2].retry_residual == retry_default == seen[-1].retry_residual  # a complete cloud keeps the retry
     view = partial_view(trimesh.load(object_path("box_v00"), force="mesh"), seed=1)
-    planned = optigrasp.plan_grasp(view.points, num_grasps=1, seed=0, config=few)
-    assert seen[-1].repair_residual == hand_default
-    # a verified single view is refined without the retry (``partial_refine_fields``), an unverified one with it
+    optigrasp.plan_grasp(view.points, num_grasps=1, seed=0, config=few)
+    assert seen[-1].repair_residual == hand_default and seen[-1].retry_residual == retry_default  # the defaults: retries on
+    # partial_refine_fields reach a verified single view's refinement, not an unverified one's
+    no_retry = dataclasses.replace(few, partial_refine_fields=(("retry_residual", 0.0),))
+    planned = optigrasp.plan_grasp(view.points, num_grasps=1, seed=0, config=no_retry)
     assert seen[-1].retry_residual == 0.0 and planned.meta["refine_fields"]["retry_residual"] == 0.0
-    optigrasp.plan_grasp(view.points, num_grasps=1, seed=0, verify=None, config=few)
+    optigrasp.plan_grasp(view.points, num_grasps=1, seed=0, verify=None, config=no_retry)
     assert seen[-1].retry_residual == retry_default
     kept = optigrasp.plan_grasp(box_cloud, num_grasps=1, seed=0, config=optigrasp.PlanConfig(candidates=1, extra_rounds=0, complete_refine_fields=()))
     assert seen[-1].repair_residual == hand_default and kept.meta["refine_fields"]["squeeze_force_n"] == 8.0
