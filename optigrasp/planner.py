@@ -141,7 +141,7 @@ class PlanConfig:
             the grasp kept): single views of the 65 validation objects held 82.7 / 83.5 / 83.8 %
             at seeds 0 / 1 / 2 against 78.5 / 84.6 / 78.1 % with ``(("retry_residual", 0.0),)``
             (the default before the retries started from the grasp kept, when they gained
-            nothing there), for 19 % fewer candidates and 36 % more IPOPT iterations per
+            nothing there), 81.2 against 74.2 % on 32 training objects, for 19 % fewer candidates and 36 % more IPOPT iterations per
             returned grasp, about a fifth more seconds (docs/planner.md).
         partial_clearance_m: ``grasp_clearance_m`` for a completed single view. Default 1.5 mm
             (the completion's error, ~3 mm Chamfer, already keeps many hidden-side contacts off the
