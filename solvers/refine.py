@@ -128,11 +128,11 @@ class Refiner:
         self.problem = problem if problem is not None else _problem(hand, self.config)
         self.linearizer = Linearizer(self.problem, obj, opposition=self.config.lambda_opposition)
         self._repair = None  # (problem, linearizer) of the repair solve
-        self._retry = {}  # opposition weight: (problem, linearizer) of a retry (``config.retry_residual``): the main problem
         if self.config.squeeze == "balanced" and self.config.repair_residual > 0:
             self._repair_problem()  # built now, so that no grasp's time includes it
-        for weight in self._retry_weights():
-            self._retry_problem(weight)
+        # per opposition weight of a retry (``config.retry_residual``): the main problem's
+        # linearizer at that weight (the weight is a parameter of the problem)
+        self._retry = {w: Linearizer(self.problem, obj, share=self.linearizer, opposition=w) for w in self._retry_weights()}
 
     def _x(self, state: GraspState, problem: RefineProblem | None = None) -> np.ndarray:
         pr = problem or self.problem
@@ -148,8 +148,8 @@ class Refiner:
         on (``repair_lambda_wrench``, opposition off); the repaired grasp replaces it if it is
         fine by the exact check, leaves the hand no deeper in itself and its grip balances better.
         With ``config.retry_residual`` > 0, a grasp that does not end ``ok`` below it is refined
-        again from the prior with each of ``retry_oppositions`` in turn (:meth:`_attempt` once
-        more), while the grasp kept still does not; a retry is kept if it ends ``ok`` and
+        again with each of ``retry_oppositions`` in turn (:meth:`_attempt` once more, from the
+        grasp kept so far or from the prior, ``retry_start``), while the grasp kept still does not; a retry is kept if it ends ``ok`` and
         balances better (``RefineConfig``).
         """
         t_start = time.perf_counter()
@@ -158,11 +158,11 @@ class Refiner:
         prior = state_from_grasp(wrist_pos, wrist_quat, theta0)
         before = lin.exact_check(prior.wrist_pos, prior.wrist_quat, theta0)
         best = self._attempt(self.problem, lin, prior, before)
-        for weight in self._retry_weights():
+        for retry_lin in self._retry.values():  # the retry weights in turn
             if best["status"] == "ok" and best["grip_residual"] < cfg.retry_residual:
                 break
             start = (best["state"], best["after"]) if cfg.retry_start == "kept" and best["status"] == "ok" else None
-            again = self._attempt(*self._retry_problem(weight), prior, before, start)
+            again = self._attempt(self.problem, retry_lin, prior, before, start)
             better = again["status"] == "ok" and (best["status"] != "ok" or _balances_better(again, best))
             best = _with_effort(again if better else best, best, again)
         best = self._synchronize(best)
@@ -177,12 +177,6 @@ class Refiner:
         if cfg.squeeze != "balanced" or not cfg.retry_residual > 0:
             return ()
         return tuple(w for w in dict.fromkeys(cfg.retry_oppositions) if w != cfg.lambda_opposition)
-
-    def _retry_problem(self, weight: float):
-        """(problem, linearizer) of a retry: the main problem, linearized with ``lambda_opposition`` = ``weight``."""
-        if weight not in self._retry:
-            self._retry[weight] = (self.problem, Linearizer(self.problem, self.obj, share=self.linearizer, opposition=weight))
-        return self._retry[weight]
 
     def _attempt(self, problem, lin, prior: GraspState, before, start=None) -> dict:
         """One refinement of ``prior`` on ``problem`` (from ``start``, a state and its exact

@@ -849,7 +849,7 @@ def test_configurations_that_differ_only_at_run_time_share_one_problem(box):
     assert not re.search(r"\b(cfg|config)\.(" + "|".join(refine_module.PARAMETER_FIELDS) + r")\b", inspect.getsource(problem))
     stronger = Refiner(hand, box, dataclasses.replace(base, lambda_opposition=30.0))
     assert stronger.problem is a.problem and stronger.linearizer.opposition == 30.0 and a.linearizer.opposition == base.lambda_opposition
-    assert a._retry and all(pr is a.problem and lin.opposition == w for w, (pr, lin) in a._retry.items())
+    assert a._retry and all(lin.problem is a.problem and lin.opposition == w for w, lin in a._retry.items())
     assert Refiner(hand, box, dataclasses.replace(base, grasp_clearance_m=0.0015)).problem is not a.problem
 
 
