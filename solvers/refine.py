@@ -150,7 +150,9 @@ class Refiner:
         With ``config.retry_residual`` > 0, a grasp that does not end ``ok`` below it is refined
         again with each of ``retry_oppositions`` in turn (:meth:`_attempt` once more, from the
         grasp kept so far or from the prior, ``retry_start``), while the grasp kept still does not; a retry is kept if it ends ``ok`` and
-        balances better (``RefineConfig``).
+        balances better (``RefineConfig``). A grasp whose pregrasp, or the way from it to the
+        grasp, lies more than ``epsilon_m`` in the object or below the support plane is
+        ``"penetration"`` (:meth:`pregrasp`).
         """
         t_start = time.perf_counter()
         hand, cfg, lin = self.hand, self.config, self.linearizer
@@ -166,7 +168,11 @@ class Refiner:
             better = again["status"] == "ok" and (best["status"] != "ok" or _balances_better(again, best))
             best = _with_effort(again if better else best, best, again)
         best = self._synchronize(best)
-        best["pregrasp"], best["pregrasp_penetration"] = self.pregrasp(best["wrist_pos"], best["wrist_quat"], best["joints"])
+        best["pregrasp"], best["pregrasp_penetration"], way = self._pregrasp_search(best["wrist_pos"], best["wrist_quat"], best["joints"])
+        if best["status"] == "ok" and not max(best["pregrasp_penetration"], way) <= cfg.epsilon_m:
+            # the judge plays the approach: a grasp reached only through the object or the
+            # support plane is not ok, however well it is held once there
+            best["status"] = "penetration"
         best["seconds"] = time.perf_counter() - t_start
         return best
 
@@ -500,8 +506,14 @@ class Refiner:
         then the same lifted off it by each of :data:`SUPPORT_LIFTS_M`). The way is checked at
         ``config.pregrasp_path_checks`` configurations evenly between the candidate and the
         grasp, interpolated as the judge moves the hand (wrist linearly and by slerp, joints
-        linearly).
+        linearly). Depths count the support plane as the object.
         """
+        return self._pregrasp_search(t, q, th)[:2]
+
+    def _pregrasp_search(self, t, q, th):
+        """(pregrasp, its penetration, the deepest penetration on its way to the grasp) of
+        :meth:`pregrasp`; the way is searched only from a candidate at most ``epsilon_m`` deep
+        (inf otherwise)."""
         hand, lin, cfg = self.hand, self.linearizer, self.config
         n = hand.palm_normal_world(t, q, th)
         checks = cfg.pregrasp_path_checks
@@ -520,13 +532,13 @@ class Refiner:
             cand = (t - backoff * n + (lift * lin.support.normal if lift else 0.0), q.copy(), hand.pregrasp_joints(th, opening))
             # penetration depths only: distances beyond 0 need not be searched (cutoff 0)
             pen = max(0.0, -lin.min_distance(*cand, cutoff=0.0))
-            way = np.inf if pen > 0 else 0.0  # the way's penetration, once the candidate is free
-            if pen == 0:
+            way = np.inf if pen > cfg.epsilon_m else 0.0  # the way's penetration, from a candidate (nearly) free
+            if pen <= cfg.epsilon_m:
                 for a in alphas:
                     way = max(way, -lin.min_distance((1 - a) * cand[0] + a * t, slerp(cand[1], q, a), (1 - a) * cand[2] + a * th, cutoff=0.0))
             key = (pen, way, max(0.0, lin.self_penetration(*cand) - allowed))
             if best_key is None or key < best_key:
-                best, best_key = (cand, pen), key
+                best, best_key = (cand, pen, way), key
             if key == (0.0, 0.0, 0.0):
                 break
         return best

@@ -122,6 +122,30 @@ def test_refinement_keeps_the_grasp_its_squeeze_and_its_pregrasp_above_the_plane
     assert np.mean(plane.motion_clearance(allegro, blind.grasps) < -0.005) > 0.5
 
 
+def test_a_grasp_whose_approach_reaches_below_the_plane_is_not_ok(allegro):
+    """``refine()`` on its own (not only the planner) calls a grasp ``ok`` only when the motion
+    the judge plays — pregrasp, the way to the grasp, the squeeze — stays within ``epsilon_m``
+    of the plane and the object: a blob on a table where one sample's only pregrasps sweep below
+    it (measured: one of the 8 samples was ``ok`` with its approach 1.8 mm below before this rule)."""
+    from optigrasp.objects import load_object, object_path
+    from optigrasp.planner import SUPPORT_LIFT_CLEARANCE_M
+    from optigrasp.prior.sampler import shipped_prior
+    from optigrasp.solvers.refine import refine
+
+    mesh = trimesh.load(object_path("blob_508"), force="mesh")
+    poses, _ = mesh.compute_stable_poses()
+    plane = SupportPlane(np.array([0.0, 0.0, 1.0]), 0.0).transformed(np.linalg.inv(poses[0]))
+    cloud = np.asarray(trimesh.sample.sample_surface(mesh, 2048, seed=2)[0])
+    raw = shipped_prior(allegro).sample(cloud, 8, seed=0)
+    raw = plane.lifted(raw, plane.grasp_clearances(allegro, raw), SUPPORT_LIFT_CLEARANCE_M)
+    res = refine(allegro, load_object("blob_508").with_support(plane), raw)
+    ok = res.status == "ok"
+    assert ok.sum() >= 4
+    eps = res.config.epsilon_m
+    assert plane.motion_clearance(allegro, res.grasps.subset(np.flatnonzero(ok))).min() >= -eps - 1e-6
+    assert res.pregrasp_penetration[ok].max() <= eps
+
+
 def test_the_shipped_table_aware_prior_draws_its_samples_above_the_table(allegro):
     """Bundled validation objects in their most probable stable pose, in a random frame: the
     prior told of the table keeps many times more of its samples above it than the plain one."""
