@@ -104,6 +104,7 @@ class PlanConfig:
             grasps whose grip residual is below this (the refinement's; a grasp without one
             counts); a verified grasp at or above it is kept and ranked after the others by its
             residual, and the loop goes on. None (default): every verified grasp counts.
+        partial_count_residual: ``count_residual`` for a completed single view.
         duplicate_m, duplicate_deg: a grasp whose wrist is within both of a better one's is a duplicate.
         refine_fields: RefineConfig fields over the hand's defaults (``RefineConfig.for_hand``),
             as (name, value) pairs. Default: the grasp kept 1.5 mm clear of the cloud's geometry
@@ -342,6 +343,7 @@ class PlanConfig:
     extra_rounds: int = 2
     sampling_attempts: int = 40
     count_residual: float | None = None
+    partial_count_residual: float | None = None
     duplicate_m: float = 0.01
     duplicate_deg: float = 15.0
     refine_fields: tuple = (("grasp_clearance_m", 0.0015), ("squeeze_force_n", 8.0))
@@ -386,8 +388,10 @@ class PlanConfig:
         for name in ("extra_rounds", "support_extra_rounds"):
             if not (isinstance(getattr(self, name), int) and 0 <= getattr(self, name) <= 10):
                 raise InvalidConfig(f"{name} must be an integer in [0, 10]; got {getattr(self, name)!r}")
-        if self.count_residual is not None and (isinstance(self.count_residual, bool) or not (isinstance(self.count_residual, (int, float)) and self.count_residual > 0)):
-            raise InvalidConfig(f"count_residual must be a grip residual > 0 or None; got {self.count_residual!r}")
+        for name in ("count_residual", "partial_count_residual"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not (isinstance(value, (int, float)) and value > 0)):
+                raise InvalidConfig(f"{name} must be a grip residual > 0 or None; got {value!r}")
         if not (self.duplicate_m >= 0 and self.duplicate_deg >= 0):
             raise InvalidConfig("duplicate_m and duplicate_deg must be >= 0")
         if not self.partial_clearance_m >= 0:
@@ -988,6 +992,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     parts, rows, iterations = [], {"status": [], "grip": [], "passed": [], "held_planned": [], "refined_ok": []}, []
     verified_pos, verified_quat, worker_seconds = [], [], [0.0, 0.0]  # the distinct verified grasps' wrists
     counted_pos, counted_quat = [], []  # of those that count toward num_grasps (PlanConfig.count_residual)
+    count_residual = config.partial_count_residual if completed else config.count_residual
     t_loop, outside = time.perf_counter(), seconds["prior"] + seconds["refine"]
     try:
         for grasp, status, grip, its, passed, shown, s_refine, s_verify in stages.results(next_grasp):
@@ -1005,7 +1010,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
             if passed and not _duplicates(pos, quat, np.reshape(verified_pos, (-1, 3)), np.reshape(verified_quat, (-1, 4)), config):
                 verified_pos.append(pos)
                 verified_quat.append(quat)
-            counts = config.count_residual is None or not grip >= config.count_residual  # NaN (no residual) counts
+            counts = count_residual is None or not grip >= count_residual  # NaN (no residual) counts
             if passed and counts and not _duplicates(pos, quat, np.reshape(counted_pos, (-1, 3)), np.reshape(counted_quat, (-1, 4)), config):
                 counted_pos.append(pos)
                 counted_quat.append(quat)
