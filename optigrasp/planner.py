@@ -47,7 +47,8 @@ reaches more than the NLP's ``epsilon_m`` below it is not replayed (status ``bel
 Verification itself runs without the table (the fc protocol has none).
 
 Candidates are refined one at a time, in order, and each one the refinement calls ok is
-replayed, until ``num_grasps`` distinct grasps are verified, the candidates run out (after
+replayed, until ``num_grasps`` distinct grasps are verified (with a grip residual below
+``PlanConfig.count_residual``, 0.03), the candidates run out (after
 ``extra_rounds`` more draws from the prior), or ``time_budget_s`` has passed (the candidates under
 way finish; the first always runs). With ``workers`` > 1 a pool of processes works on the next
 candidates while the results are read in order, so the plan stops at the same candidate and
@@ -103,8 +104,13 @@ class PlanConfig:
         count_residual: with verification, the loop stops at ``num_grasps`` distinct verified
             grasps whose grip residual is below this (the refinement's; a grasp without one
             counts); a verified grasp at or above it is kept and ranked after the others by its
-            residual, and the loop goes on. None (default): every verified grasp counts.
-        partial_count_residual: ``count_residual`` for a completed single view.
+            residual, and the loop goes on (None: every verified grasp counts). Default 0.03: on
+            the 65 validation objects (4 grasps each, judged on the true mesh) complete clouds
+            96.2 / 94.6 / 91.9 % at seeds 0 / 1 / 2 against 94.2 / 93.5 / 88.8 % with every
+            verified grasp counted (32 training objects 96.1 against 95.3 %), for about 30 %
+            more candidates per grasp; single views 83.8 / 85.0 / 85.4 % against 82.7 / 83.5 /
+            83.8 % (training objects, seeds 0 / 1: 78.9 / 86.7 % against 81.2 / 84.4 %), for
+            10–20 % more (docs/planner.md).
         duplicate_m, duplicate_deg: a grasp whose wrist is within both of a better one's is a duplicate.
         refine_fields: RefineConfig fields over the hand's defaults (``RefineConfig.for_hand``),
             as (name, value) pairs. Default: the grasp kept 1.5 mm clear of the cloud's geometry
@@ -342,8 +348,7 @@ class PlanConfig:
     candidates: int = 4
     extra_rounds: int = 2
     sampling_attempts: int = 40
-    count_residual: float | None = None
-    partial_count_residual: float | None = None
+    count_residual: float | None = 0.03
     duplicate_m: float = 0.01
     duplicate_deg: float = 15.0
     refine_fields: tuple = (("grasp_clearance_m", 0.0015), ("squeeze_force_n", 8.0))
@@ -388,10 +393,9 @@ class PlanConfig:
         for name in ("extra_rounds", "support_extra_rounds"):
             if not (isinstance(getattr(self, name), int) and 0 <= getattr(self, name) <= 10):
                 raise InvalidConfig(f"{name} must be an integer in [0, 10]; got {getattr(self, name)!r}")
-        for name in ("count_residual", "partial_count_residual"):
-            value = getattr(self, name)
-            if value is not None and (isinstance(value, bool) or not (isinstance(value, (int, float)) and value > 0)):
-                raise InvalidConfig(f"{name} must be a grip residual > 0 or None; got {value!r}")
+        value = self.count_residual
+        if value is not None and (isinstance(value, bool) or not (isinstance(value, (int, float)) and value > 0)):
+            raise InvalidConfig(f"count_residual must be a grip residual > 0 or None; got {value!r}")
         if not (self.duplicate_m >= 0 and self.duplicate_deg >= 0):
             raise InvalidConfig("duplicate_m and duplicate_deg must be >= 0")
         if not self.partial_clearance_m >= 0:
@@ -992,7 +996,6 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     parts, rows, iterations = [], {"status": [], "grip": [], "passed": [], "held_planned": [], "refined_ok": []}, []
     verified_pos, verified_quat, worker_seconds = [], [], [0.0, 0.0]  # the distinct verified grasps' wrists
     counted_pos, counted_quat = [], []  # of those that count toward num_grasps (PlanConfig.count_residual)
-    count_residual = config.partial_count_residual if completed else config.count_residual
     t_loop, outside = time.perf_counter(), seconds["prior"] + seconds["refine"]
     try:
         for grasp, status, grip, its, passed, shown, s_refine, s_verify in stages.results(next_grasp):
@@ -1010,7 +1013,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
             if passed and not _duplicates(pos, quat, np.reshape(verified_pos, (-1, 3)), np.reshape(verified_quat, (-1, 4)), config):
                 verified_pos.append(pos)
                 verified_quat.append(quat)
-            counts = count_residual is None or not grip >= count_residual  # NaN (no residual) counts
+            counts = config.count_residual is None or not grip >= config.count_residual  # NaN (no residual) counts
             if passed and counts and not _duplicates(pos, quat, np.reshape(counted_pos, (-1, 3)), np.reshape(counted_quat, (-1, 4)), config):
                 counted_pos.append(pos)
                 counted_quat.append(quat)

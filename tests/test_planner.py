@@ -228,29 +228,26 @@ def test_only_verified_grasps_below_the_count_residual_end_the_plan(box_cloud):
     toward the grasps asked for, so the plan goes on; it is still returned, ranked after the
     verified grasps that count (lower residual first)."""
     config = dict(candidates=2, extra_rounds=0)
-    plain = optigrasp.plan_grasp(box_cloud, num_grasps=2, seed=0, config=optigrasp.PlanConfig(**config))
+    plain = optigrasp.plan_grasp(box_cloud, num_grasps=2, seed=0, config=optigrasp.PlanConfig(count_residual=None, **config))
     assert plain.meta["candidates_processed"] < 4 and list(plain.status) == ["verified", "verified"]
     strict = optigrasp.plan_grasp(box_cloud, num_grasps=2, seed=0, config=optigrasp.PlanConfig(count_residual=1e-9, **config))
     assert strict.meta["candidates_processed"] == 4  # no refined grasp balances to 1e-9: all are replayed
     verified = strict.status == "verified"
     assert verified.sum() >= 2 and verified[: verified.sum()].all()  # verified first
     assert np.all(np.diff(strict.score[verified]) <= 0)  # then by residual
-    # a single view's own limit (partial_count_residual) leaves complete clouds alone, and acts on views
-    other = optigrasp.plan_grasp(box_cloud, num_grasps=2, seed=0, config=optigrasp.PlanConfig(partial_count_residual=1e-9, **config))
-    assert other.meta["candidates_processed"] == plain.meta["candidates_processed"]
+    # a completed single view alike
     from optigrasp.objects import object_path
     from optigrasp.views import partial_view
 
     view = partial_view(trimesh.load(object_path("box_v00"), force="mesh"), seed=1).points
     counted = {}
-    for name in ("count_residual", "partial_count_residual"):
-        g = optigrasp.plan_grasp(view, num_grasps=1, seed=0, config=optigrasp.PlanConfig(**{name: 1e-9}, candidates=6, extra_rounds=0))
+    for limit in (None, 1e-9):
+        g = optigrasp.plan_grasp(view, num_grasps=1, seed=0, config=optigrasp.PlanConfig(count_residual=limit, candidates=6, extra_rounds=0))
         assert g.meta["view"]["completed"]
-        counted[name] = g.meta["candidates_processed"]
-    assert counted["count_residual"] < counted["partial_count_residual"] == 6
-    for name in ("count_residual", "partial_count_residual"):
-        with pytest.raises(InvalidConfig, match=name):
-            optigrasp.PlanConfig(**{name: 0.0})
+        counted[limit] = g.meta["candidates_processed"]
+    assert counted[None] < counted[1e-9] == 6
+    with pytest.raises(InvalidConfig, match="count_residual"):
+        optigrasp.PlanConfig(count_residual=0.0)
 
 
 def test_a_verified_complete_cloud_is_refined_without_the_repair(box_cloud, monkeypatch):
