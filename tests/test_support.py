@@ -126,7 +126,7 @@ def test_a_grasp_whose_approach_reaches_below_the_plane_is_not_ok(allegro):
     """``refine()`` on its own (not only the planner) calls a grasp ``ok`` only when the motion
     the judge plays — pregrasp, the way to the grasp, the squeeze — stays within ``epsilon_m``
     of the plane and the object: a blob on a table where one sample's only pregrasps sweep below
-    it (measured: one of the 8 samples was ``ok`` with its approach 1.8 mm below before this rule)."""
+    it (measured: without the rule one of the 8 samples was ``ok`` with its approach 1.8 mm below)."""
     from optigrasp.objects import load_object, object_path
     from optigrasp.planner import SUPPORT_LIFT_CLEARANCE_M
     from optigrasp.prior.sampler import shipped_prior
