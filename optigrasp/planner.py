@@ -539,6 +539,13 @@ def _duplicates(pos: np.ndarray, quat: np.ndarray, others_pos: np.ndarray, other
     return bool((close & (_angle_deg(quat, others_quat) <= config.duplicate_deg)).any())
 
 
+def _add_distinct(wrists: tuple[list, list], pos: np.ndarray, quat: np.ndarray, config: PlanConfig) -> None:
+    """Append a wrist to ``wrists`` (positions, quaternions) unless one of them duplicates it."""
+    if not _duplicates(pos, quat, np.reshape(wrists[0], (-1, 3)), np.reshape(wrists[1], (-1, 4)), config):
+        wrists[0].append(pos)
+        wrists[1].append(quat)
+
+
 def _distinct(order, grasps, config: PlanConfig) -> list[int]:
     """The grasps of ``order`` that no earlier one of them duplicates, in order."""
     kept: list[int] = []
@@ -994,8 +1001,10 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         return state["candidates"].subset([state["started"] - 1])
 
     parts, rows, iterations = [], {"status": [], "grip": [], "passed": [], "held_planned": [], "refined_ok": []}, []
-    verified_pos, verified_quat, worker_seconds = [], [], [0.0, 0.0]  # the distinct verified grasps' wrists
-    counted_pos, counted_quat = [], []  # of those that count toward num_grasps (PlanConfig.count_residual)
+    worker_seconds = [0.0, 0.0]
+    # the distinct verified grasps' wrists, and those of the ones that count toward num_grasps
+    # (PlanConfig.count_residual), as (positions, quaternions)
+    verified_wrists, counted_wrists = ([], []), ([], [])
     t_loop, outside = time.perf_counter(), seconds["prior"] + seconds["refine"]
     try:
         for grasp, status, grip, its, passed, shown, s_refine, s_verify in stages.results(next_grasp):
@@ -1010,16 +1019,13 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
             worker_seconds[0] += s_refine
             worker_seconds[1] += s_verify
             pos, quat = grasp.wrist_pos[0], grasp.wrist_quat[0]
-            if passed and not _duplicates(pos, quat, np.reshape(verified_pos, (-1, 3)), np.reshape(verified_quat, (-1, 4)), config):
-                verified_pos.append(pos)
-                verified_quat.append(quat)
-            counts = config.count_residual is None or not grip >= config.count_residual  # NaN (no residual) counts
-            if passed and counts and not _duplicates(pos, quat, np.reshape(counted_pos, (-1, 3)), np.reshape(counted_quat, (-1, 4)), config):
-                counted_pos.append(pos)
-                counted_quat.append(quat)
-            verified = len(verified_pos)
+            if passed:
+                _add_distinct(verified_wrists, pos, quat, config)
+                if config.count_residual is None or not grip >= config.count_residual:  # NaN (no residual) counts
+                    _add_distinct(counted_wrists, pos, quat, config)
+            verified = len(verified_wrists[0])
             say(f"candidate {len(parts)}: {shown} ({verified} distinct verified)")
-            if verify == "mujoco" and len(counted_pos) >= num_grasps:
+            if verify == "mujoco" and len(counted_wrists[0]) >= num_grasps:
                 break
     finally:
         stages.close()
@@ -1029,7 +1035,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     share = worker_seconds[0] / max(1e-12, sum(worker_seconds))
     seconds["refine"] += wall * share
     seconds["verify"] += wall * (1 - share)
-    candidates, rounds, done, verified = state["candidates"], state["rounds"], len(parts), len(verified_pos)
+    candidates, rounds, done, verified = state["candidates"], state["rounds"], len(parts), len(verified_wrists[0])
     all_grasps = GraspSet.concatenate(parts, meta={}) if parts else None
 
     t0 = time.perf_counter()
