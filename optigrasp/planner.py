@@ -47,8 +47,9 @@ reaches more than the NLP's ``epsilon_m`` below it is not replayed (status ``bel
 Verification itself runs without the table (the fc protocol has none).
 
 Candidates are refined one at a time, in order, and each one the refinement calls ok is
-replayed, until ``num_grasps`` distinct grasps are verified (with a grip residual below
-``PlanConfig.count_residual``, 0.03), the candidates run out (after
+replayed (one whose grip residual is at or above ``PlanConfig.count_residual``, 0.03, only after
+the loop, best residual first, if too few grasps were verified), until ``num_grasps`` distinct
+grasps are verified (with a grip residual below ``count_residual``), the candidates run out (after
 ``extra_rounds`` more draws from the prior), or ``time_budget_s`` has passed (the candidates under
 way finish; the first always runs). With ``workers`` > 1 a pool of processes works on the next
 candidates while the results are read in order, so the plan stops at the same candidate and
@@ -103,8 +104,9 @@ class PlanConfig:
         sampling_attempts: annotation attempts per grasp asked for (``prior="sampling"``).
         count_residual: with verification, the loop stops at ``num_grasps`` distinct verified
             grasps whose grip residual is below this (the refinement's; a grasp without one
-            counts); a verified grasp at or above it is kept and ranked after the others by its
-            residual, and the loop goes on (None: every verified grasp counts). Default 0.03: on
+            counts); a grasp at or above it is replayed only after the loop, best residual
+            first, while fewer than ``num_grasps`` are verified, and ranks after the others by
+            its residual (None: every grasp is replayed in turn and counts). Default 0.03: on
             the 65 validation objects (4 grasps each, judged on the true mesh) complete clouds
             96.2 / 94.6 / 91.9 % at seeds 0 / 1 / 2 against 94.2 / 93.5 / 88.8 % with every
             verified grasp counted (32 training objects 96.1 against 95.3 %), for about 30 %
@@ -627,8 +629,11 @@ class _Stages:
     """
 
     def __init__(self, hand, nlp, judge, label: str, workers: int, min_clearance_m: float = 0.0, also=(), reopen_rad: float = 0.0,
-                 reopen_clearance_m: float = 0.0, support=None, support_epsilon_m: float = 0.001):
+                 reopen_clearance_m: float = 0.0, support=None, support_epsilon_m: float = 0.001, defer_residual: float | None = None):
         self.hand, self.nlp, self.judge, self.label, self.workers = hand, nlp, judge, label, int(workers)
+        # a refined grasp whose grip residual is at or above this is not replayed in turn: it
+        # cannot count toward num_grasps, and is verified (:meth:`verify`) only if needed
+        self.defer_residual = defer_residual
         self.support, self.support_epsilon_m = support, float(support_epsilon_m)
         self.also = list(also)  # Judges on other geometries a verified grasp must also hold on
         self.min_clearance_m = float(min_clearance_m)
@@ -637,7 +642,8 @@ class _Stages:
 
     def run(self, grasp):
         """(grasp, refinement status, grip residual, IPOPT iterations, passed, shown status,
-        refinement seconds, verification seconds) of a one-grasp set, in this process."""
+        refinement seconds, verification seconds, deferred) of a one-grasp set, in this process;
+        ``deferred``: replayable but not replayed (``defer_residual``)."""
         t0 = time.perf_counter()
         if self.nlp is not None:
             result = self.nlp(grasp)
@@ -657,18 +663,26 @@ class _Stages:
             if self.support.motion_clearance(self.hand, grasp)[0] < -self.support_epsilon_m:
                 status = "below_support"
         t1 = time.perf_counter()
-        passed, shown = False, status
+        passed, shown, deferred = False, status, False
         # only grasps the refinement calls ok are replayed: the others (penetrating, in touch with
         # nothing, unsolved) rank below every ok grasp whatever the judge would say
         if self.judge is not None and status in ("ok", "learned", "unrefined"):
-            row = self.judge.rows(grasp, metrics=False)[0]
-            passed, shown = bool(row["success"]), "verified" if row["success"] else f"failed_{row['failure']}"
-            for other in self.also if passed else ():
-                row = other.rows(grasp, metrics=False)[0]
-                if not row["success"]:
-                    passed, shown = False, f"failed_{row['failure']}_elsewhere"
-                    break
-        return grasp, status, grip, its, passed, shown, t1 - t0, time.perf_counter() - t1
+            if self.defer_residual is not None and grip >= self.defer_residual:  # NaN is not deferred
+                deferred = True
+            else:
+                passed, shown = self.verify(grasp)
+        return grasp, status, grip, its, passed, shown, t1 - t0, time.perf_counter() - t1, deferred
+
+    def verify(self, grasp) -> tuple[bool, str]:
+        """(passed, shown status) of a refined one-grasp set: replayed on the geometry, then on
+        each of ``also``."""
+        row = self.judge.rows(grasp, metrics=False)[0]
+        passed, shown = bool(row["success"]), "verified" if row["success"] else f"failed_{row['failure']}"
+        for other in self.also if passed else ():
+            row = other.rows(grasp, metrics=False)[0]
+            if not row["success"]:
+                return False, f"failed_{row['failure']}_elsewhere"
+        return passed, shown
 
     def results(self, next_grasp):
         """The results of :meth:`run` on the one-grasp sets ``next_grasp()`` gives (None: no
@@ -968,7 +982,8 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
             also = [Judge(hand, ObjectGeometry.from_cloud(o, config=config.cloud_geometry_config()), config.verification_judge_config(partial=True, other=True)) for o in others]
             lap("geometry", t0)
     stages = _Stages(hand, nlp, judge, "learned" if refine == "learned" else "unrefined", workers, config.min_clearance_m, also,
-                     config.reopen_rad, config.reopen_clearance_m, support, nlp.config.epsilon_m if nlp is not None else 0.001)
+                     config.reopen_rad, config.reopen_clearance_m, support, nlp.config.epsilon_m if nlp is not None else 0.001,
+                     defer_residual=config.count_residual)
     if refine.startswith("learned"):  # the learned steps run on all candidates at once (torch, batched)
         t0 = time.perf_counter()
         candidates = refiner.refine(geometry, candidates, steps=config.learned_steps)
@@ -1005,9 +1020,12 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     # the distinct verified grasps' wrists, and those of the ones that count toward num_grasps
     # (PlanConfig.count_residual), as (positions, quaternions)
     verified_wrists, counted_wrists = ([], []), ([], [])
+    waiting = []  # the candidates whose replay was deferred (_Stages.defer_residual), by index
     t_loop, outside = time.perf_counter(), seconds["prior"] + seconds["refine"]
     try:
-        for grasp, status, grip, its, passed, shown, s_refine, s_verify in stages.results(next_grasp):
+        for grasp, status, grip, its, passed, shown, s_refine, s_verify, deferred in stages.results(next_grasp):
+            if deferred:
+                waiting.append(len(parts))
             parts.append(grasp)
             rows["status"].append(shown)
             rows["grip"].append(grip)
@@ -1035,6 +1053,18 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
     share = worker_seconds[0] / max(1e-12, sum(worker_seconds))
     seconds["refine"] += wall * share
     seconds["verify"] += wall * (1 - share)
+    # too few counted: the deferred candidates are replayed, best grip first, until num_grasps
+    # distinct ones are verified (they rank after the counted ones, as if replayed in turn)
+    t0, replayed = time.perf_counter(), 0
+    for i in sorted(waiting, key=lambda i: rows["grip"][i]) if len(counted_wrists[0]) < num_grasps else ():
+        if len(verified_wrists[0]) >= num_grasps or (time_budget_s is not None and time.perf_counter() - t_start > time_budget_s):
+            break
+        passed, shown = stages.verify(parts[i])
+        replayed += 1
+        rows["passed"][i], rows["status"][i], rows["held_planned"][i] = passed, shown, passed or shown.endswith("_elsewhere")
+        if passed:
+            _add_distinct(verified_wrists, parts[i].wrist_pos[0], parts[i].wrist_quat[0], config)
+    seconds["verify"] += time.perf_counter() - t0
     candidates, rounds, done, verified = state["candidates"], state["rounds"], len(parts), len(verified_wrists[0])
     all_grasps = GraspSet.concatenate(parts, meta={}) if parts else None
 
@@ -1058,6 +1088,7 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         "prior": prior, "refine": refine, "completion": view_info["completion"], "verify": verify, "workers": int(workers), "time_budget_s": time_budget_s,
         "view": view_info, "config": dataclasses.asdict(config), "refine_fields": used_fields, "seconds": {**seconds, "total": total},
         "candidates": int(len(candidates)), "prior_rounds": rounds + 1, "candidates_processed": int(done), "verified_distinct": int(verified),
+        "replays_deferred": len(waiting), "deferred_replayed": replayed,
         "ipopt_iterations_mean": float(np.mean(iterations)) if iterations else None,
         "cloud_points": int(len(points)), "stray_points_dropped": n_stray, "provenance": provenance(),
         "support_plane": support.coefficients.tolist() if support is not None else None, "support_rejected": rejected[0],

@@ -223,7 +223,7 @@ def test_more_candidates_are_drawn_while_too_few_are_verified(box_cloud):
         optigrasp.PlanConfig(extra_rounds=-1)
 
 
-def test_only_verified_grasps_below_the_count_residual_end_the_plan(box_cloud):
+def test_only_verified_grasps_below_the_count_residual_end_the_plan(box_cloud, monkeypatch):
     """``count_residual``: a verified grasp whose grip residual is not below it does not count
     toward the grasps asked for, so the plan goes on; it is still returned, ranked after the
     verified grasps that count (lower residual first)."""
@@ -235,6 +235,17 @@ def test_only_verified_grasps_below_the_count_residual_end_the_plan(box_cloud):
     verified = strict.status == "verified"
     assert verified.sum() >= 2 and verified[: verified.sum()].all()  # verified first
     assert np.all(np.diff(strict.score[verified]) <= 0)  # then by residual
+    # none counts, so each ok candidate is replayed after the loop, best residual first, until
+    # two are verified: the grasps are those of replaying each in turn
+    assert plain.meta["replays_deferred"] == 0 and strict.meta["replays_deferred"] >= strict.meta["deferred_replayed"] >= 2
+    import optigrasp.planner as planner
+
+    verify_in_turn = planner._Stages.__init__
+    monkeypatch.setattr(planner._Stages, "__init__", lambda self, *a, **k: verify_in_turn(self, *a, **{**k, "defer_residual": None}))
+    in_turn = optigrasp.plan_grasp(box_cloud, num_grasps=2, seed=0, config=optigrasp.PlanConfig(count_residual=1e-9, **config))
+    assert in_turn.meta["replays_deferred"] == 0
+    assert list(in_turn.status) == list(strict.status) and np.array_equal(in_turn.joints, strict.joints)
+    assert np.array_equal(in_turn.wrist_pos, strict.wrist_pos)
     # a completed single view alike
     from optigrasp.objects import object_path
     from optigrasp.views import partial_view
