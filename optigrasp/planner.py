@@ -134,7 +134,8 @@ class PlanConfig:
             true mesh keeps 3 N (there 8 N gave no gain: 73.3 % against 75.4 %, bench_prior.py).
         complete_refine_fields: RefineConfig fields over ``refine_fields`` for a complete cloud
             whose grasps are verified (``verify="mujoco"``), as (name, value) pairs. Default: no
-            repair solve (``repair_residual`` 0). ``refine()`` alone needs the repair, a second
+            repair solve (``repair_residual`` 0), and the retries below 0.03 (the end of this
+            entry). ``refine()`` alone needs the repair, a second
             solve with the wrench term for a grasp whose grip does not balance (62.1 against
             54.0 % judged, docs/refinement.md); a verified plan replaces a candidate that fails
             instead, and without the repair a candidate's refinement took 0.090 s against 0.142 s
@@ -148,10 +149,19 @@ class PlanConfig:
             refinement's retries (``retry_residual``, more solves with a stronger opposition
             term for a grasp whose grip does not balance): 91.5 / 92.7 / 91.9 % at seeds 0 / 1
             / 2 against 94.2 / 88.5 / 88.8 % without them (718 against 706 of 780 grasps), for
-            1.92–2.68 candidates per grasp against 2.75–3.52.
+            1.92–2.68 candidates per grasp against 2.75–3.52. Both kinds of cloud retry every
+            grasp whose grip residual is not below ``count_residual``'s default, 0.03
+            (``retry_residual`` 0.03 against the refinement's 0.05), since such a grasp cannot
+            count: over 1,036 grasps each (the 65 validation objects at seeds 0 / 1 / 2, 32
+            training objects at seeds 0 / 1) single views held 873 either way for 15 % fewer
+            candidates and 5 % fewer IPOPT iterations per grasp, complete clouds (validation
+            seeds 0 / 1 / 2, training seed 0) 857 against 858 of 908 for 11 % fewer candidates
+            and 2 % fewer iterations
+            (docs/planner.md).
         partial_refine_fields: RefineConfig fields over ``refine_fields`` for a completed single
-            view whose grasps are verified. Default: none (the refinement's retries, each from
-            the grasp kept): single views of the 65 validation objects held 82.7 / 83.5 / 83.8 %
+            view whose grasps are verified. Default: the refinement's retries (each from the grasp
+            kept), below 0.03 as above. With them at 0.05, the refinement's own default, single
+            views of the 65 validation objects held 82.7 / 83.5 / 83.8 %
             at seeds 0 / 1 / 2 against 78.5 / 84.6 / 78.1 % with ``(("retry_residual", 0.0),)``
             (the default before the retries started from the grasp kept, when they gained
             nothing there), 81.2 against 74.2 % on 32 training objects, for 19 % fewer candidates and 36 % more IPOPT iterations per
@@ -354,8 +364,8 @@ class PlanConfig:
     duplicate_m: float = 0.01
     duplicate_deg: float = 15.0
     refine_fields: tuple = (("grasp_clearance_m", 0.0015), ("squeeze_force_n", 8.0))
-    complete_refine_fields: tuple = (("repair_residual", 0.0),)
-    partial_refine_fields: tuple = ()
+    complete_refine_fields: tuple = (("repair_residual", 0.0), ("retry_residual", 0.03))
+    partial_refine_fields: tuple = (("retry_residual", 0.03),)
     partial_clearance_m: float = 0.0015
     completion_margin_m: float = 0.0015
     completion_margin_reach_m: float = 0.02

@@ -264,7 +264,7 @@ def test_only_verified_grasps_below_the_count_residual_end_the_plan(box_cloud, m
 def test_a_verified_complete_cloud_is_refined_without_the_repair(box_cloud, monkeypatch):
     """``complete_refine_fields`` (no repair solve) reaches the NLP of a verified complete cloud,
     and only there: an unverified plan and a single view keep the hand's repair;
-    ``partial_refine_fields`` (by default none: a single view keeps the retries) that of a
+    ``partial_refine_fields`` (by default the retries below ``count_residual``) that of a
     verified single view, and only there."""
     from optigrasp.objects import object_path
     from optigrasp.solvers import refine as refine_module
@@ -287,10 +287,13 @@ def test_a_verified_complete_cloud_is_refined_without_the_repair(box_cloud, monk
     unverified = optigrasp.plan_grasp(box_cloud, num_grasps=1, seed=0, verify=None, config=few)
     assert seen[-1].repair_residual == hand_default and "repair_residual" not in unverified.meta["refine_fields"]
     retry_default = RefineConfig.for_hand(optigrasp.load_hand("allegro")).retry_residual
-    assert retry_default > 0 and seen[-2].retry_residual == retry_default == seen[-1].retry_residual  # a complete cloud keeps the retry
+    # a verified plan retries every grasp that could not count (count_residual), an unverified
+    # one keeps the refinement's own retries
+    assert retry_default > few.count_residual and seen[-1].retry_residual == retry_default
+    assert seen[-2].retry_residual == few.count_residual == verified.meta["refine_fields"]["retry_residual"]
     view = partial_view(trimesh.load(object_path("box_v00"), force="mesh"), seed=1)
     optigrasp.plan_grasp(view.points, num_grasps=1, seed=0, config=few)
-    assert seen[-1].repair_residual == hand_default and seen[-1].retry_residual == retry_default  # the defaults: retries on
+    assert seen[-1].repair_residual == hand_default and seen[-1].retry_residual == few.count_residual  # the defaults: retries on
     # partial_refine_fields reach a verified single view's refinement, not an unverified one's
     no_retry = dataclasses.replace(few, partial_refine_fields=(("retry_residual", 0.0),))
     planned = optigrasp.plan_grasp(view.points, num_grasps=1, seed=0, config=no_retry)
