@@ -126,7 +126,7 @@ def test_a_completed_view_is_verified_at_its_own_share_of_the_limits(box_cloud):
     from optigrasp.views import partial_view
 
     view = partial_view(trimesh.load(object_path("box_v00"), force="mesh"), seed=1)
-    few = dict(candidates=1, extra_rounds=0, partial_verify_depth_scales=())  # the planned guess alone
+    few = dict(candidates=3, extra_rounds=0, partial_verify_depth_scales=())  # the planned guess alone
     loose = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=optigrasp.PlanConfig(partial_verify_tolerance=1.0, **few))
     strict = optigrasp.plan_grasp(view.points, num_grasps=2, seed=0, config=optigrasp.PlanConfig(partial_verify_tolerance=0.001, **few))
     assert loose.meta["view"]["completed"] and "verified" in set(loose.status)
