@@ -106,13 +106,20 @@ class PlanConfig:
             grasps whose grip residual is below this (the refinement's; a grasp without one
             counts); a grasp at or above it is replayed only after the loop, best residual
             first, while fewer than ``num_grasps`` are verified, and ranks after the others by
-            its residual (None: every grasp is replayed in turn and counts). Default 0.03: on
+            its residual (None: every grasp is replayed in turn and counts). A verified plan
+            also refines with it as ``retry_residual`` (unless ``refine_fields`` or the fields
+            below set that), since a grasp that ends at or above it cannot count. Default 0.03: on
             the 65 validation objects (4 grasps each, judged on the true mesh) complete clouds
             96.2 / 94.6 / 91.9 % at seeds 0 / 1 / 2 against 94.2 / 93.5 / 88.8 % with every
             verified grasp counted (32 training objects 96.1 against 95.3 %), for about 30 %
             more candidates per grasp; single views 83.8 / 85.0 / 85.4 % against 82.7 / 83.5 /
             83.8 % (training objects, seeds 0 / 1: 78.9 / 86.7 % against 81.2 / 84.4 %), for
-            10–20 % more (docs/planner.md).
+            10–20 % more (docs/planner.md). Retrying below it rather than the refinement's 0.05:
+            over 1,036 grasps each (the 65 validation objects at seeds 0 / 1 / 2, 32 training
+            objects at seeds 0 / 1) single views held 873 either way for 15 % fewer candidates
+            and 5 % fewer IPOPT iterations per grasp, complete clouds (validation seeds 0 / 1 /
+            2, training seed 0) 857 against 858 of 908 for 11 % fewer candidates and 2 % fewer
+            iterations (docs/planner.md).
         duplicate_m, duplicate_deg: a grasp whose wrist is within both of a better one's is a duplicate.
         refine_fields: RefineConfig fields over the hand's defaults (``RefineConfig.for_hand``),
             as (name, value) pairs. Default: the grasp kept 1.5 mm clear of the cloud's geometry
@@ -134,8 +141,7 @@ class PlanConfig:
             true mesh keeps 3 N (there 8 N gave no gain: 73.3 % against 75.4 %, bench_prior.py).
         complete_refine_fields: RefineConfig fields over ``refine_fields`` for a complete cloud
             whose grasps are verified (``verify="mujoco"``), as (name, value) pairs. Default: no
-            repair solve (``repair_residual`` 0), and the retries below 0.03 (the end of this
-            entry). ``refine()`` alone needs the repair, a second
+            repair solve (``repair_residual`` 0). ``refine()`` alone needs the repair, a second
             solve with the wrench term for a grasp whose grip does not balance (62.1 against
             54.0 % judged, docs/refinement.md); a verified plan replaces a candidate that fails
             instead, and without the repair a candidate's refinement took 0.090 s against 0.142 s
@@ -149,19 +155,12 @@ class PlanConfig:
             refinement's retries (``retry_residual``, more solves with a stronger opposition
             term for a grasp whose grip does not balance): 91.5 / 92.7 / 91.9 % at seeds 0 / 1
             / 2 against 94.2 / 88.5 / 88.8 % without them (718 against 706 of 780 grasps), for
-            1.92–2.68 candidates per grasp against 2.75–3.52. Both kinds of cloud retry every
-            grasp whose grip residual is not below ``count_residual``'s default, 0.03
-            (``retry_residual`` 0.03 against the refinement's 0.05), since such a grasp cannot
-            count: over 1,036 grasps each (the 65 validation objects at seeds 0 / 1 / 2, 32
-            training objects at seeds 0 / 1) single views held 873 either way for 15 % fewer
-            candidates and 5 % fewer IPOPT iterations per grasp, complete clouds (validation
-            seeds 0 / 1 / 2, training seed 0) 857 against 858 of 908 for 11 % fewer candidates
-            and 2 % fewer iterations
-            (docs/planner.md).
+            1.92–2.68 candidates per grasp against 2.75–3.52 (retrying below 0.05, before
+            ``count_residual`` set it).
         partial_refine_fields: RefineConfig fields over ``refine_fields`` for a completed single
-            view whose grasps are verified. Default: the refinement's retries (each from the grasp
-            kept), below 0.03 as above. With them at 0.05, the refinement's own default, single
-            views of the 65 validation objects held 82.7 / 83.5 / 83.8 %
+            view whose grasps are verified. Default: none (the refinement's retries, each from
+            the grasp kept, below ``count_residual``). With them below 0.05, the refinement's own
+            default, single views of the 65 validation objects held 82.7 / 83.5 / 83.8 %
             at seeds 0 / 1 / 2 against 78.5 / 84.6 / 78.1 % with ``(("retry_residual", 0.0),)``
             (the default before the retries started from the grasp kept, when they gained
             nothing there), 81.2 against 74.2 % on 32 training objects, for 19 % fewer candidates and 36 % more IPOPT iterations per
@@ -364,8 +363,8 @@ class PlanConfig:
     duplicate_m: float = 0.01
     duplicate_deg: float = 15.0
     refine_fields: tuple = (("grasp_clearance_m", 0.0015), ("squeeze_force_n", 8.0))
-    complete_refine_fields: tuple = (("repair_residual", 0.0), ("retry_residual", 0.03))
-    partial_refine_fields: tuple = (("retry_residual", 0.03),)
+    complete_refine_fields: tuple = (("repair_residual", 0.0),)
+    partial_refine_fields: tuple = ()
     partial_clearance_m: float = 0.0015
     completion_margin_m: float = 0.0015
     completion_margin_reach_m: float = 0.02
@@ -964,6 +963,9 @@ def plan_grasp(cloud, *, hand="allegro", num_grasps: int = 8, view: str = "auto"
         from optigrasp.solvers.refine import Refiner
 
         fields = dict(config.refine_fields)
+        if verify == "mujoco" and config.count_residual is not None:
+            # a grasp that ends at or above count_residual cannot count: retry it
+            fields.setdefault("retry_residual", config.count_residual)
         if completed:
             fields["grasp_clearance_m"] = config.partial_clearance_m
             if verify == "mujoco":

@@ -264,7 +264,7 @@ def test_only_verified_grasps_below_the_count_residual_end_the_plan(box_cloud, m
 def test_a_verified_complete_cloud_is_refined_without_the_repair(box_cloud, monkeypatch):
     """``complete_refine_fields`` (no repair solve) reaches the NLP of a verified complete cloud,
     and only there: an unverified plan and a single view keep the hand's repair;
-    ``partial_refine_fields`` (by default the retries below ``count_residual``) that of a
+    ``partial_refine_fields`` (by default none; a verified plan retries below ``count_residual``) that of a
     verified single view, and only there."""
     from optigrasp.objects import object_path
     from optigrasp.solvers import refine as refine_module
