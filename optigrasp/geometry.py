@@ -276,9 +276,14 @@ class ObjectGeometry:
         pieces = []
         for c in np.unique(labels):
             # a cluster's hull spans its voxels grown by one (within the solid), so that
-            # neighbouring pieces overlap and leave no gap inside the volume
-            grown = ndimage.binary_dilation(label_grid == c, iterations=1) & solid
-            members = np.concatenate([origin + (np.argwhere(grown) + 0.5) * pitch, pts[point_labels == c]])
+            # neighbouring pieces overlap and leave no gap inside the volume; grown in the
+            # cluster's box widened by one voxel, which holds all of the growth (the same
+            # voxels, in the same order, as growing it in the whole grid, at a fraction of the cost)
+            own = solid_idx[labels == c]
+            lo, hi = np.maximum(own.min(0) - 1, 0), np.minimum(own.max(0) + 2, solid.shape)
+            box = tuple(slice(a, b) for a, b in zip(lo, hi))
+            grown = ndimage.binary_dilation(label_grid[box] == c, iterations=1) & solid[box]
+            members = np.concatenate([origin + (np.argwhere(grown) + lo + 0.5) * pitch, pts[point_labels == c]])
             try:
                 hull = ConvexHull(members)
                 piece_pts = hull.points[hull.vertices]
