@@ -9,6 +9,7 @@ so names, defaults and options stay those of the published model.
 
 from __future__ import annotations
 
+import functools
 import os
 import pathlib
 import xml.etree.ElementTree as ET
@@ -57,6 +58,19 @@ def hand_spec_with_free_root(xml_path: pathlib.Path) -> mujoco.MjSpec:
     The free joint's qpos is then the pose of the MJCF world frame: position, wxyz quaternion.
     """
     xml_path = pathlib.Path(xml_path)
+    xml, dirs = _free_root_xml(str(xml_path), xml_path.stat().st_mtime_ns)
+    spec = mujoco.MjSpec.from_string(xml)
+    for setter, base in dirs:
+        setattr(spec, setter, base)
+    return spec
+
+
+@functools.lru_cache(maxsize=8)
+def _free_root_xml(xml_path: str, mtime_ns: int) -> tuple[str, tuple[tuple[str, str], ...]]:
+    """The rewritten MJCF text of :func:`hand_spec_with_free_root` and its asset folders, made once
+    per file and modification time (every judge's scene starts from it; the flattening and
+    rewriting took half of a scene's set-up)."""
+    xml_path = pathlib.Path(xml_path)
     flat = mujoco.MjSpec.from_file(str(xml_path)).to_xml()
     root = ET.fromstring(flat)
     worldbody = root.find("worldbody")
@@ -70,10 +84,10 @@ def hand_spec_with_free_root(xml_path: pathlib.Path) -> mujoco.MjSpec:
             worldbody.append(child)  # scene furniture stays in the world
         else:
             hand_root.append(child)
-    spec = mujoco.MjSpec.from_string(ET.tostring(root, encoding="unicode"))
     compiler = root.find("compiler")
+    dirs = []
     for attr, setter in (("meshdir", "meshdir"), ("texturedir", "texturedir")):
         rel = compiler.get(attr) if compiler is not None else None
         base = xml_path.parent / rel if rel else xml_path.parent
-        setattr(spec, setter, str(base.resolve()))
-    return spec
+        dirs.append((setter, str(base.resolve())))
+    return ET.tostring(root, encoding="unicode"), tuple(dirs)

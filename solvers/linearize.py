@@ -133,7 +133,8 @@ class Linearizer:
         self.config = problem.config
         self.opposition = float(problem.config.lambda_opposition if opposition is None else opposition)
         self.reach = np.array([float(np.max(np.linalg.norm(g.key_points, axis=1)) + g.radius) for g in hand.geoms])
-        self.pairs = self_collision_pairs(hand)
+        # the hand's colliding pairs, as the shared linearizer found them (the same hand model)
+        self.pairs = share.pairs if share is not None else self_collision_pairs(hand)
         self._pair_index = np.array(self.pairs, dtype=int).reshape(-1, 2).T
         # per finger with contact candidates: the indices of those that may be its touch point
         self.pad_points = [idx for idx in problem.finger_points if len(idx)]
