@@ -96,11 +96,14 @@ class PlanConfig:
         candidates: prior samples drawn per grasp asked for.
         extra_rounds: how many times more candidates are drawn (``candidates`` per grasp asked
             for again, with seeds derived from the plan's) when those drawn are used up with
-            fewer distinct verified grasps than asked for (with ``verify``). Default 2: on complete
-            clouds of the 65 validation objects (4 grasps each, judged on the true mesh) the
-            returned grasps were verified 97.3 % of the time against 89.6 % without, and held on
-            the true mesh 90.8 % of the time against 86.5 % (an unverified grasp held only one
-            time in four), for about 15 % more time (docs/planner.md).
+            fewer distinct verified grasps than asked for (with ``verify``). Default 4: on complete
+            clouds of the 65 validation objects (4 grasps each, judged on the true mesh) two rounds
+            verified the returned grasps 97.3 % of the time against 89.6 % without, and they held
+            on the true mesh 90.8 % of the time against 86.5 % (an unverified grasp held only one
+            time in four), for about 15 % more time; complete clouds now need no third round (the
+            same figures with 4 as with 2), single views do: with 4 rather than 2, 98.8 against
+            95.8 % of their returned grasps verified (seed 0) and 84.7 against 84.1 % held on the
+            true mesh (seeds 0-2) for a tenth more candidates (docs/planner.md).
         sampling_attempts: annotation attempts per grasp asked for (``prior="sampling"``).
         count_residual: with verification, the loop stops at ``num_grasps`` distinct verified
             grasps whose grip residual is below this (the refinement's; a grasp without one
@@ -357,7 +360,7 @@ class PlanConfig:
     """
 
     candidates: int = 4
-    extra_rounds: int = 2
+    extra_rounds: int = 4
     sampling_attempts: int = 40
     count_residual: float | None = 0.03
     duplicate_m: float = 0.01
