@@ -32,6 +32,18 @@ def test_hand_compiles_and_steps_without_warning(hand):
     assert np.isfinite(data.qpos).all()
 
 
+def test_each_spec_is_fresh(hand):
+    """A scene edits the spec it is given: the next one the hand gives is the published model again."""
+    first = hand.spec()
+    body = first.body("hand_root").first_body()
+    body.pos = np.asarray(body.pos) + [0.5, 0.0, 0.0]
+    moved = first.compile()
+    again = hand.spec().compile()
+    root_child = mujoco.mj_name2id(again, mujoco.mjtObj.mjOBJ_BODY, body.name)
+    assert np.allclose(moved.body_pos[root_child] - again.body_pos[root_child], [0.5, 0.0, 0.0])
+    assert np.array_equal(again.body_pos, hand.spec().compile().body_pos)
+
+
 def test_joint_counts(hand):
     expected = {"allegro": (16, 16), "leap": (16, 16), "shadow": (24, 20)}[hand.name]
     assert (hand.n_joints, len(hand.actuators)) == expected
